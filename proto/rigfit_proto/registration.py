@@ -1,0 +1,127 @@
+"""The `registration.json` document (format `rigfit.registration/1`, see shared/docs/CONTRACT.md).
+
+Written by the renderer's registration, read by every service (and editable by users: search spaces,
+excluded bones). Unknown fields are kept, so newer writers stay readable by older readers.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+FORMAT = "rigfit.registration/1"
+FILENAME = "registration.json"
+
+Range = tuple[float, float]
+
+
+class _Open(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+class RigInfo(_Open):
+    file: str
+    sha256: str
+    armature: str
+
+
+class SearchSpace(_Open):
+    """Per-axis ranges relative to the bone's neutral channels, in pose-bone local space.
+
+    rotation = q_neutral * q(Euler XYZ of the deltas in degrees); location = neutral + delta.
+    A locked (or ineffective) channel has the range (0, 0).
+    """
+
+    location: tuple[Range, Range, Range]
+    rotation_euler_deg: tuple[Range, Range, Range]
+
+    @field_validator("location", "rotation_euler_deg")
+    @classmethod
+    def _ordered(cls, value: tuple[Range, Range, Range]) -> tuple[Range, Range, Range]:
+        for lo, hi in value:
+            if not lo <= hi:
+                raise ValueError(f"range [{lo}, {hi}] is reversed: write [min, max]")
+        return value
+
+
+class FacialControl(_Open):
+    name: str
+    parent: str | None
+    weighted: bool
+    vertices: int
+    impact_map: str
+    search_space: SearchSpace
+    kind: Literal["bone", "eye"] = "bone"
+    moves_vertices: int = 0
+
+
+class ExcludedBone(_Open):
+    name: str
+    reason: str
+
+
+class ShapeKey(_Open):
+    mesh: str
+    name: str
+    range: Range
+
+
+class Camera(_Open):
+    type: Literal["ORTHO", "PERSP"]
+    matrix_world: list[list[float]]
+    ortho_scale: float | None = None
+    lens_mm: float | None = None
+    sensor_width_mm: float | None = None
+    clip: Range
+    resolution: tuple[int, int]
+
+
+class RenderSettings(_Open):
+    engine: str = "BLENDER_WORKBENCH"
+    light: str
+    color_type: str
+    aa: str = "OFF"
+    background: tuple[float, float, float]
+    view_transform: str = "Standard"
+    cavity: bool = False
+    specular: bool = True
+
+
+class ImpactNode(_Open):
+    name: str
+    children: list["ImpactNode"] = Field(default_factory=list)
+
+
+class Registration(_Open):
+    format: Literal["rigfit.registration/1"] = FORMAT
+    rig: RigInfo
+    head_bone: str
+    forward_axis: Literal["+X", "-X", "+Y", "-Y"]
+    facial_controls: list[FacialControl]
+    excluded_bones: list[ExcludedBone]
+    shape_keys: list[ShapeKey]
+    camera: Camera
+    render: RenderSettings
+    rig_model: dict | None = None
+    warnings: list[str] = Field(default_factory=list)
+    impact_tree: ImpactNode | None = None
+
+    def control(self, name: str) -> FacialControl:
+        for c in self.facial_controls:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "Registration":
+        """Read `folder/registration.json`; raises FileNotFoundError or pydantic.ValidationError."""
+        path = Path(folder) / FILENAME
+        return cls.model_validate(json.loads(path.read_text(encoding="utf-8")))
+
+    def save(self, folder: str | Path) -> Path:
+        path = Path(folder) / FILENAME
+        path.write_text(self.model_dump_json(indent=2, exclude_none=False) + "\n", encoding="utf-8")
+        return path

@@ -1,0 +1,139 @@
+"""The Blender render engine behind the worker and `rigfit render`: registered rig + pose -> pixels.
+
+A registration folder holds `scene.blend` (the rig as imported, animation detached, camera and render
+settings applied) and `registration.json`. `BlenderEngine.load` opens the scene with scripts off;
+`render` sets absolute pose channels (CONTRACT.md pose format), renders, and returns (H, W, 3) uint8
+RGB arrays. Bones and shape keys a pose leaves out keep their neutral values. No result cache: every
+pose is rendered.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import bpy
+import mathutils
+import numpy as np
+
+from rigfit_proto.pose import Pose
+from rigfit_proto.registration import Registration
+
+from . import render as render_path
+from .errors import RenderError
+from .importer import disable_scripts
+
+SCENE_FILE = "scene.blend"
+
+
+class BlenderEngine:
+    """Holds one registered rig at a time in this process's bpy session (bpy is process-global)."""
+
+    def __init__(self) -> None:
+        self.registration: Registration | None = None
+        self.folder: Path | None = None
+        self._neutral: dict[str, tuple] = {}
+        self._keys: dict[str, tuple[bpy.types.ShapeKey, float]] = {}
+        self._touched: set[str] = set()
+        self._touched_keys: set[str] = set()
+
+    # -- rigs -------------------------------------------------------------------------------
+    def held_rigs(self) -> list[str]:
+        return [self.registration.rig.sha256] if self.registration else []
+
+    def load(self, folder: str | Path) -> Registration:
+        """Open a registration folder. Raises RenderError(rig_not_found | rig_load_failed)."""
+        folder = Path(folder)
+        scene_file = folder / SCENE_FILE
+        if not scene_file.is_file():
+            raise RenderError("rig_not_found", f"{folder} is not a registration folder (no {SCENE_FILE}): "
+                                               "run `rigfit register RIG --out DIR` first")
+        try:
+            reg = Registration.load(folder)
+        except Exception as e:  # noqa: BLE001 - any unreadable JSON is the same user problem
+            raise RenderError("rig_load_failed", f"{folder}/registration.json is unreadable: {e}".splitlines()[0]) from None
+        disable_scripts()
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(scene_file), load_ui=False, use_scripts=False)
+        except RuntimeError as e:
+            raise RenderError("rig_load_failed", f"cannot open {scene_file}: {str(e).strip()[:200]}") from None
+        disable_scripts()
+        arm = bpy.data.objects.get(reg.rig.armature)
+        if arm is None or arm.type != "ARMATURE":
+            raise RenderError("rig_load_failed", f"{scene_file} has no armature {reg.rig.armature!r}")
+        render_path.apply_settings(bpy.context.scene, reg.render, reg.camera)
+        self._arm = arm
+        self._neutral = {pb.name: (pb.location.copy(), pb.rotation_quaternion.copy(), pb.scale.copy())
+                         for pb in arm.pose.bones}
+        self._keys = {}
+        for sk in reg.shape_keys:
+            obj = bpy.data.objects.get(sk.mesh)
+            kb = obj.data.shape_keys.key_blocks.get(sk.name) if obj and obj.data.shape_keys else None
+            if kb is not None:
+                self._keys[f"{sk.mesh}/{sk.name}"] = (kb, kb.value)
+        self._touched, self._touched_keys = set(), set()
+        self.registration, self.folder = reg, folder
+        return reg
+
+    def ensure(self, sha256: str | None, path: str | None) -> Registration:
+        """Make the rig `sha256` current, loading `path` if another (or none) is held."""
+        if self.registration and (sha256 is None or self.registration.rig.sha256 == sha256) and \
+                (path is None or self.folder == Path(path)):
+            return self.registration
+        if not path:
+            raise RenderError("rig_not_found", f"rig {sha256} is not loaded here and the request gives no path")
+        reg = self.load(path)
+        if sha256 and reg.rig.sha256 != sha256:
+            raise RenderError("rig_not_found", f"{path} holds rig {reg.rig.sha256[:12]}, not {sha256[:12]}")
+        return reg
+
+    # -- poses ------------------------------------------------------------------------------
+    def _check(self, pose: Pose) -> None:
+        bones = self._arm.pose.bones
+        for name, ch in pose.bones.items():
+            if name not in bones:
+                raise RenderError("unknown_bone", f"bone {name!r} is not in armature {self._arm.name!r}")
+            if ch.rotation_quaternion is not None and math.fsum(v * v for v in ch.rotation_quaternion) < 1e-12:
+                raise RenderError("bad_value", f"bone {name!r}: rotation_quaternion has zero length")
+        for key in pose.shape_keys:
+            if key not in self._keys:
+                raise RenderError("unknown_shape_key", f"shape key {key!r} is not registered (write MESH/KEY, "
+                                                       f"one of: {', '.join(sorted(self._keys)[:8]) or 'none'})")
+
+    def apply(self, pose: Pose) -> None:
+        """Set the pose on the armature: listed channels absolute, everything else neutral."""
+        self._check(pose)
+        bones = self._arm.pose.bones
+        for name in self._touched - set(pose.bones):
+            loc, rot, scl = self._neutral[name]
+            pb = bones[name]
+            pb.location, pb.rotation_quaternion, pb.scale = loc, rot, scl
+        for name, ch in pose.bones.items():
+            pb = bones[name]
+            loc, rot, scl = self._neutral[name]
+            pb.location = ch.location if ch.location is not None else loc
+            pb.rotation_quaternion = (mathutils.Quaternion(ch.rotation_quaternion).normalized()
+                                      if ch.rotation_quaternion is not None else rot)
+            pb.scale = ch.scale if ch.scale is not None else scl
+        self._touched = set(pose.bones)
+        for key in self._touched_keys - set(pose.shape_keys):
+            kb, neutral = self._keys[key]
+            kb.value = neutral
+        for key, value in pose.shape_keys.items():
+            kb, _ = self._keys[key]
+            kb.value = min(max(value, kb.slider_min), kb.slider_max)
+        self._touched_keys = set(pose.shape_keys)
+
+    def render_pose(self, pose: Pose) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of one pose."""
+        if self.registration is None:
+            raise RenderError("rig_not_found", "no rig loaded")
+        self.apply(pose)
+        return render_path.render_rgb(bpy.context.scene)
+
+    def render(self, rig, poses: list[Pose]) -> list[np.ndarray]:
+        """Worker entry point: `rig` has .sha256 and .path (rigfit_proto.messages.RigRef)."""
+        self.ensure(rig.sha256, rig.path)
+        for p in poses:  # refuse the whole batch before rendering any of it
+            self._check(p)
+        return [self.render_pose(p) for p in poses]

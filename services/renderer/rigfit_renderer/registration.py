@@ -1,0 +1,227 @@
+"""Rig registration: rig file -> registration folder (registration.json, neutral.png, impact maps).
+
+Steps: import (scripts off) -> head bone -> candidate bones below it -> probe the evaluated mesh for
+controls -> facing -> face camera -> render settings -> save `scene.blend` -> reopen it through the
+render engine (the one image path) -> neutral.png and impact maps -> registration.json.
+Contract: the folder is self-contained: a render worker needs nothing else.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import tempfile
+from difflib import get_close_matches
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from rigfit_proto.pose import Pose
+from rigfit_proto.registration import (
+    Camera, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, SearchSpace, ShapeKey,
+)
+
+from . import geometry, naming, search_space
+from .engine import SCENE_FILE, BlenderEngine
+from .errors import RegistrationError
+from .impact import impact_filename, render_impact_maps
+from .images import write_png
+from .importer import import_rig
+from .probe import probe_bones
+from .rigdata import bone_tree, evaluated_positions, mesh_weights, own_weight, subtree_weight
+
+log = logging.getLogger("rigfit.renderer.registration")
+MOVE_TOL = 1e-4  # of the face height: smaller displacements are numerical noise
+
+
+def _compile(pattern: str | None, flag: str) -> re.Pattern[str] | None:
+    if not pattern:
+        return None
+    try:
+        return re.compile(pattern)
+    except re.error as e:
+        raise RegistrationError(f"{flag} {pattern!r} is not a valid regular expression: {e}") from None
+
+
+def _to_quaternion(arm: bpy.types.Object) -> None:
+    """Pose bones to rotation mode QUATERNION, keeping their orientation (the pose format's mode)."""
+    for pb in arm.pose.bones:
+        if pb.rotation_mode != "QUATERNION":
+            pb.rotation_mode = "QUATERNION"  # Blender converts the stored rotation
+
+
+def _limits(pb: bpy.types.PoseBone) -> tuple[list, list]:
+    """LIMIT_LOCATION / LIMIT_ROTATION constraints in LOCAL space, as deltas from the neutral channels."""
+    loc: list = [None, None, None]
+    rot: list = [None, None, None]
+    euler = pb.rotation_quaternion.to_euler("XYZ")
+    for c in pb.constraints:
+        if c.mute or c.influence < 1.0 or getattr(c, "owner_space", "LOCAL") != "LOCAL":
+            continue
+        for i, ax in enumerate("xyz"):
+            if c.type == "LIMIT_LOCATION":
+                lo = getattr(c, f"min_{ax}") - pb.location[i] if getattr(c, f"use_min_{ax}") else -math.inf
+                hi = getattr(c, f"max_{ax}") - pb.location[i] if getattr(c, f"use_max_{ax}") else math.inf
+                loc[i] = (lo, hi)
+            elif c.type == "LIMIT_ROTATION" and getattr(c, f"use_limit_{ax}"):
+                rot[i] = (math.degrees(getattr(c, f"min_{ax}") - euler[i]), math.degrees(getattr(c, f"max_{ax}") - euler[i]))
+    return loc, rot
+
+
+def _render_settings(meshes: list[str]) -> RenderSettings:
+    textured = any(
+        n.type == "TEX_IMAGE" and n.image is not None
+        for m in meshes for slot in bpy.data.objects[m].material_slots
+        if slot.material and slot.material.use_nodes for n in slot.material.node_tree.nodes
+    )
+    return RenderSettings(engine="BLENDER_WORKBENCH", light="STUDIO", color_type="TEXTURE" if textured else "MATERIAL",
+                          aa="OFF", background=(0.0, 0.0, 0.0), view_transform="Standard")
+
+
+def _hide_helpers(arm: bpy.types.Object, meshes: list[str]) -> None:
+    """Unskinned meshes not attached to the armature (the glTF importer's Icosphere) stay out of renders."""
+    for o in bpy.data.objects:
+        if o.type == "MESH" and o.name not in meshes and o.parent != arm:
+            o.hide_render = True
+
+
+def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> ImpactNode:
+    nodes = {c: ImpactNode(name=c) for c in controls}
+    root = ImpactNode(name=head)
+    for c in controls:  # parents before children: descendants() order
+        parent = next((a for a in tree.ancestors(c) if a in nodes), None)
+        (nodes[parent] if parent else root).children.append(nodes[c])
+    return root
+
+
+def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
+                 head_bone: str | None = None, include: str | None = None, exclude: str | None = None,
+                 resolution: int = 256) -> Registration:
+    """Register a rig into `out_dir` (created). Raises RigImportError / RegistrationError on bad input."""
+    out = Path(out_dir)
+    inc, exc = _compile(include, "--include"), _compile(exclude, "--exclude")
+    with tempfile.TemporaryDirectory(prefix="rigfit-import-") as tmp:
+        rig = import_rig(rig_path, tmp, armature)
+        arm = rig.armature_object
+        warnings = list(rig.warnings)
+        _to_quaternion(arm)
+        tree = bone_tree(arm)
+        meshes = rig.skinned_meshes
+        weights = mesh_weights(arm, meshes)
+        weighted = {b for mw in weights for i, b in enumerate(mw.bones) if mw.weights[:, i].max() > 0}
+
+        if head_bone is not None and head_bone not in tree.parent:
+            close = get_close_matches(head_bone, list(tree.parent), n=3)
+            raise RegistrationError(f"no bone named {head_bone!r} in armature {arm.name!r}"
+                                    + (f"; did you mean {', '.join(close)}?" if close else ""))
+        try:
+            head = head_bone or naming.detect_head_bone(tree, weighted)
+        except naming.HeadBoneNotFound as e:
+            raise RegistrationError(str(e)) from None
+        below = tree.descendants(head)
+        base = evaluated_positions(meshes)
+        # the face region: the head and what hangs below it, hair and other spring bones left out
+        region_w = subtree_weight(weights, {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")})
+        region = region_w >= 0.5 if (region_w >= 0.5).any() else region_w > 0
+        if not region.any():
+            raise RegistrationError(f"head bone {head!r} and the bones below it deform no vertices: "
+                                    "pass the right --head-bone")
+        head_pts = base[region]
+        face_height = float(np.ptp(head_pts, axis=0).max())
+
+        # -- candidates and default exclusions (names), then probing -------------------------
+        excluded: list[ExcludedBone] = []
+        rigify_like = any(b.startswith("DEF-") for b in tree.parent) and any(not naming.is_mechanism(b) and
+                                                                             not b.startswith("DEF-") for b in below)
+        candidates = []
+        for b in below:
+            if exc and exc.search(b):
+                excluded.append(ExcludedBone(name=b, reason="excluded by --exclude"))
+                continue
+            forced = bool(inc and inc.search(b))
+            reason = naming.name_exclusion(b)
+            if reason is None and rigify_like and naming.is_mechanism(b):
+                reason = "control-rig mechanism bone (MCH-/ORG-)"
+            if reason and not forced:
+                excluded.append(ExcludedBone(name=b, reason=reason))
+            else:
+                candidates.append(b)
+        probes = probe_bones(arm, meshes, candidates, base, step=0.05 * face_height)
+        tol = MOVE_TOL * face_height
+        controls, face_mask, face_move = [], np.zeros(len(base), bool), np.zeros(len(base))
+        for b in candidates:
+            p = probes[b]
+            moved_loc, moved_rot = p.location > tol, p.rotation > tol
+            if not (moved_loc.any() or moved_rot.any()):
+                pb = arm.pose.bones[b]
+                if b not in weighted and not tree.children(b):
+                    reason = "unweighted end/tip leaf"
+                elif len(pb.constraints):
+                    reason = "follows constraints: its own channels move nothing"
+                else:
+                    reason = "moves no face vertices"
+                excluded.append(ExcludedBone(name=b, reason=reason))
+                continue
+            controls.append(b)
+            face_mask |= moved_loc | moved_rot
+            face_move = np.maximum(face_move, np.maximum(p.location, p.rotation))
+
+        # -- facing and camera ---------------------------------------------------------------
+        origin = np.array(arm.matrix_world @ arm.pose.bones[head].head)
+        forward, conf = geometry.facing_axis(head_pts, base[face_mask], face_move[face_mask], origin)
+        if conf < 0.05:
+            warnings.append("could not tell which way the face points; assumed -Y (edit forward_axis and camera "
+                            "in registration.json if wrong)")
+        matrix, ortho, clip = geometry.frame_ortho(head_pts, forward)
+        camera = Camera(type="ORTHO", matrix_world=matrix, ortho_scale=ortho, clip=clip,
+                        resolution=(resolution, resolution))
+
+        # -- controls ------------------------------------------------------------------------
+        taken: set[str] = set()
+        facial = []
+        for b in controls:
+            pb, p = arm.pose.bones[b], probes[b]
+            loc_lim, rot_lim = _limits(pb)
+            info = search_space.ChannelInfo(
+                lock_location=tuple(pb.lock_location), lock_rotation=tuple(pb.lock_rotation),
+                location_effective=bool((p.location > tol).any()), rotation_effective=bool((p.rotation > tol).any()),
+                is_eye=naming.is_eye(b), location_limits=tuple(loc_lim), rotation_limits_deg=tuple(rot_lim))
+            own = own_weight(weights, b)
+            facial.append(FacialControl(
+                name=b, parent=tree.parent[b], weighted=bool(own.max(initial=0) > 0), vertices=int((own > 0).sum()),
+                impact_map=impact_filename(b, taken),
+                search_space=SearchSpace(**search_space.search_space(face_height, info)),
+                kind="eye" if info.is_eye else "bone",
+                moves_vertices=int(((p.location > tol) | (p.rotation > tol)).sum())))
+        if not facial:
+            warnings.append(f"no facial controls found below {head!r}: only head motion can be fitted "
+                            "(pass --include REGEX or --head-bone NAME if the face has bones elsewhere)")
+        shape_keys = [ShapeKey(mesh=m, name=kb.name, range=(kb.slider_min, kb.slider_max))
+                      for m in meshes if bpy.data.objects[m].data.shape_keys
+                      for kb in bpy.data.objects[m].data.shape_keys.key_blocks[1:]]
+
+        settings = _render_settings(meshes)
+        _hide_helpers(arm, meshes)
+        reg = Registration(
+            rig=RigInfo(file=Path(rig_path).name, sha256=rig.sha256, armature=arm.name),
+            head_bone=head, forward_axis=forward, facial_controls=facial, excluded_bones=excluded,
+            shape_keys=shape_keys, camera=camera, render=settings, rig_model=None, warnings=warnings,
+            impact_tree=_impact_tree(head, controls, tree),
+            skinned_meshes=meshes, face_height=face_height, scene_file=SCENE_FILE, neutral_image="neutral.png")
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            bpy.ops.file.pack_all()
+        except RuntimeError as e:  # a missing texture: render without it rather than fail
+            reg.warnings.append(f"some textures could not be packed: {str(e).strip()[:200]}")
+        bpy.ops.wm.save_as_mainfile(filepath=str(out / SCENE_FILE), check_existing=False, compress=False)
+        reg.save(out)
+
+    engine = BlenderEngine()
+    engine.load(out)
+    write_png(out / "neutral.png", engine.render_pose(Pose()))
+    render_impact_maps(bpy.context.scene, weights, controls, out, {c.name: c.impact_map for c in facial})
+    for w in reg.warnings:
+        log.warning("%s", w)
+    return reg

@@ -1,0 +1,439 @@
+"""Deterministic sample character: a stylised human head on a lean deform-only face rig.
+
+Contract of the file written by `build_sample_rig(out_path)`:
+
+* Geometry is a pure function of this module's constants (no randomness, no clock): building twice gives
+  the same vertices, vertex-group weights and bones.
+* The character faces -Y, +Z is up, the head is about 0.25 m tall with its centre near z = 1.6 m;
+  the character's left (``.L``) is +X.
+* Meshes: ``Skin`` (skull, brow ridge, brows, nose, cheeks, lips, chin, ears, neck stump; one connected
+  mesh with a slit between the lips), ``MouthCavity`` (near-black bag behind the slit), ``Eye.L/R``
+  (white with a dark iris and pupil), ``Lid.T.L``, ``Lid.B.L``, ``Lid.T.R``, ``Lid.B.R`` (shells just
+  outside the eyeballs). Every mesh is parented to ``Armature`` and has one Armature modifier using it.
+* Materials carry flat ``diffuse_color`` values for Workbench ``color_type='MATERIAL'``.
+* ``Armature``: deform bones only, no constraints or drivers; ``root > neck > head > facial bones``, with
+  ``lip.B`` a child of ``jaw``. Rest pose is the neutral face; pose channels are identity, rotation mode
+  'QUATERNION'. Every bone's local X axis is world +X, so a positive rotation about local X pitches a
+  forward-pointing bone downward: it opens ``jaw``, lowers the gaze of ``eye.*``, closes ``lid.T.*``
+  (fully at about +30 degrees); ``lid.B.*`` closes with a negative rotation (about -25 degrees).
+  Eye and lid bones have their heads at the eyeball centre.
+* Weights: the skin is weighted by bone heat (ARMATURE_AUTO) with ``root``, eye and lid bones excluded,
+  then each facial bone's weights are limited to a radius around the bone (the removed weight goes to
+  the bone's parent) and normalised. Eyeballs and lids are rigid (100 % to their bone); the mouth cavity
+  is explicitly split between ``head`` (upper part) and ``jaw`` (lower part).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import sys
+
+import numpy as np
+
+CENTRE = np.array([0.0, 0.0, 1.6])  # head centre, world metres
+MOUTH_Z = -0.068  # mouth line, relative to CENTRE
+EYE_C = np.array([0.032, -0.069, 0.022])  # left eyeball centre relative to CENTRE (mirror for right)
+EYE_R = 0.0125
+SOCKET_R = 0.0150
+SEGMENTS, RINGS = 96, 64  # skin grid around / top-to-bottom; ring RINGS // 2 is the mouth line
+MOUTH_HALF = 9  # slit spans segments -MOUTH_HALF..MOUTH_HALF (corners shared)
+
+MATERIALS = {  # name -> flat RGBA for Workbench
+    "skin": (0.80, 0.60, 0.48, 1.0),
+    "lips": (0.72, 0.30, 0.30, 1.0),
+    "brows": (0.22, 0.13, 0.07, 1.0),
+    "eye_white": (0.95, 0.95, 0.92, 1.0),
+    "iris": (0.16, 0.10, 0.05, 1.0),
+    "pupil": (0.01, 0.01, 0.01, 1.0),
+    "mouth": (0.03, 0.01, 0.01, 1.0),
+}
+
+# name, parent, head, tail (relative to CENTRE, left side; ".L" names are mirrored to ".R"),
+# heat-weighted?, falloff (full weight within r0 of the bone, none beyond r1) or None
+_M = MOUTH_Z
+BONES = [
+    ("root", None, (0, 0.018, -1.6), (0, 0.018, -1.45), False, None),
+    ("neck", "root", (0, 0.018, -0.20), (0, 0.018, -0.09), True, None),
+    ("head", "neck", (0, 0.018, -0.09), (0, 0.018, 0.11), True, None),
+    ("jaw", "head", (0, -0.005, -0.035), (0, -0.062, -0.100), True, (0.045, 0.075)),
+    ("lip.T", "head", (0, -0.079, _M + 0.008), (0, -0.090, _M + 0.008), True, (0.010, 0.026)),
+    ("lip.B", "jaw", (0, -0.077, _M - 0.009), (0, -0.088, _M - 0.009), True, (0.010, 0.026)),
+    ("lip_corner.L", "head", (0.020, -0.072, _M), (0.024, -0.081, _M), True, (0.008, 0.022)),
+    ("cheek.L", "head", (0.040, -0.058, -0.020), (0.044, -0.070, -0.020), True, (0.012, 0.032)),
+    ("brow_inner.L", "head", (0.015, -0.072, 0.043), (0.015, -0.082, 0.043), True, (0.008, 0.022)),
+    ("brow_outer.L", "head", (0.042, -0.062, 0.046), (0.045, -0.072, 0.046), True, (0.008, 0.022)),
+    ("eye.L", "head", tuple(EYE_C), tuple(EYE_C + (0, -0.02, 0)), False, None),
+    ("lid.T.L", "head", tuple(EYE_C), tuple(EYE_C + (0, -0.018, 0.006)), False, None),
+    ("lid.B.L", "head", tuple(EYE_C), tuple(EYE_C + (0, -0.018, -0.006)), False, None),
+]
+
+
+def bone_table() -> list[tuple]:
+    """All bones (left entries mirrored to .R), parents before children: (name, parent, head, tail,
+    heat, falloff) with world-space head/tail."""
+    out = []
+    for name, parent, head, tail, heat, fall in BONES:
+        sides = [(name, parent, 1.0)]
+        if name.endswith(".L"):
+            sides.append((name[:-2] + ".R", parent, -1.0))
+        for nm, par, sx in sides:
+            h = CENTRE + np.array(head) * (sx, 1, 1)
+            t = CENTRE + np.array(tail) * (sx, 1, 1)
+            out.append((nm, par, h, t, heat, fall))
+    return out
+
+
+# --------------------------------------------------------------------------- signed distance field
+def _ellipsoid(p, c, r):
+    q = (p - c) / r
+    k0 = np.linalg.norm(q, axis=-1)
+    k1 = np.linalg.norm(q / r, axis=-1)
+    return k0 * (k0 - 1.0) / np.maximum(k1, 1e-9)
+
+
+def _capsule(p, a, b, r):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    pa, ba = p - a, b - a
+    h = np.clip((pa @ ba) / (ba @ ba), 0.0, 1.0)
+    return np.linalg.norm(pa - h[..., None] * ba, axis=-1) - r
+
+
+def _smin(a, b, k):
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    return b + (a - b) * h - k * h * (1.0 - h)
+
+
+def _mirror(p):
+    """Fold +X/-X so left-side features serve both sides."""
+    q = p.copy()
+    q[..., 0] = np.abs(q[..., 0])
+    return q
+
+
+def head_sdf(p: np.ndarray) -> np.ndarray:
+    """Signed distance (approximate, metres) of the head surface; p relative to CENTRE, shape (..., 3)."""
+    m = _mirror(p)
+    d = _ellipsoid(p, (0, 0.012, 0.02), (0.074, 0.097, 0.100))  # skull
+    d = _smin(d, _ellipsoid(p, (0, -0.028, 0.0), (0.066, 0.058, 0.080)), 0.015)  # face plate
+    d = _smin(d, _ellipsoid(p, (0, -0.030, -0.068), (0.055, 0.060, 0.055)), 0.02)  # jaw
+    d = _smin(d, _ellipsoid(p, (0, -0.056, -0.066), (0.033, 0.038, 0.028)), 0.01)  # muzzle
+    d = _smin(d, _ellipsoid(p, (0, -0.070, -0.108), (0.019, 0.017, 0.016)), 0.012)  # chin
+    d = _smin(d, _capsule(p, (0, 0.018, -0.24), (0, 0.018, -0.03), 0.046), 0.02)  # neck
+    d = _smin(d, _capsule(m, (0.004, -0.078, 0.041), (0.050, -0.062, 0.043), 0.009), 0.012)  # brow
+    d = _smin(d, _ellipsoid(m, (0.045, -0.056, -0.020), (0.027, 0.028, 0.024)), 0.015)  # cheek
+    d = _smin(d, _ellipsoid(m, (0.073, 0.012, -0.002), (0.012, 0.017, 0.028)), 0.008)  # ear
+    d = _smin(d, _capsule(p, (0, -0.083, 0.016), (0, -0.103, -0.026), 0.0075), 0.008)  # nose ridge
+    d = _smin(d, _ellipsoid(p, (0, -0.093, -0.031), (0.014, 0.013, 0.010)), 0.006)  # nose tip
+    d = _smin(d, _ellipsoid(m, (0.012, -0.087, -0.033), (0.008, 0.009, 0.007)), 0.005)  # nostril wing
+    upper = _capsule(m, (0.0, -0.087, _M + 0.0045), (0.019, -0.083, _M + 0.002), 0.0055)
+    lower = _capsule(m, (0.0, -0.085, _M - 0.0065), (0.017, -0.081, _M - 0.004), 0.0065)
+    d = _smin(d, np.minimum(upper, lower), 0.004)  # lips (crease between them at the mouth line)
+    socket = np.linalg.norm(m - EYE_C, axis=-1) - SOCKET_R
+    return -_smin(-d, socket, 0.004)  # carve the eye sockets
+
+
+def _surface_along(origin, dirs, r_max=0.35, step=0.0015):
+    """Outermost point where each ray origin + t*dir crosses the head surface."""
+    ts = np.arange(r_max, 0.0, -step)
+    pts = origin + ts[None, :, None] * dirs[:, None, :]
+    inside = head_sdf(pts) < 0.0
+    first = np.argmax(inside, axis=1)  # first inside sample marching inward
+    hi, lo = ts[first] + step, ts[first]  # hi outside, lo inside
+    for _ in range(30):
+        mid = 0.5 * (hi + lo)
+        ins = head_sdf(origin + mid[:, None] * dirs) < 0.0
+        lo, hi = np.where(ins, mid, lo), np.where(ins, hi, mid)
+    return origin + lo[:, None] * dirs
+
+
+def _warped_angles(n, span, centre, width, gain):
+    """n+1 angles over [0, span] with sample density 1 + gain*gauss((a-centre)/width)."""
+    a = np.linspace(0.0, span, 4001)
+    cdf = np.concatenate([[0.0], np.cumsum(1.0 + gain * np.exp(-(((a[1:] - centre) / width) ** 2)))])
+    cdf /= cdf[-1]
+    return np.interp(np.linspace(0.0, 1.0, n + 1), cdf, np.concatenate([a, [span]])[: len(cdf)])
+
+
+# --------------------------------------------------------------------------- geometry builders
+def skin_geometry():
+    """Skin mesh as (verts (N,3) world, faces list, face material names, lower-side vertex mask)."""
+    half = math.pi / 2
+    top = _warped_angles(RINGS // 2, half, math.radians(50), math.radians(30), 1.5)  # crown -> mouth
+    bot = half + _warped_angles(RINGS // 2, half, 0.0, math.radians(25), 1.0)  # mouth -> neck base
+    phi = np.concatenate([top, bot[1:]])[1:-1]  # ring polar angles, ring index 1..RINGS-1
+    th_half = _warped_angles(SEGMENTS // 2, math.pi, 0.0, math.radians(45), 1.8)
+    theta = np.concatenate([th_half, -th_half[-2:0:-1]])  # j = 0 front, then toward +X, back, -X
+    sp, cp = np.sin(phi)[:, None], np.cos(phi)[:, None]
+    dirs = np.stack(np.broadcast_arrays(sp * np.sin(theta), -sp * np.cos(theta), cp), -1).reshape(-1, 3)
+    dirs = np.concatenate([dirs, [[0, 0, 1], [0, 0, -1]]])
+    origin = np.array([0.0, 0.0, MOUTH_Z])
+    pos = _surface_along(origin, dirs)
+
+    S, n_ring = SEGMENTS, RINGS - 1
+    vid = lambda i, j: (i - 1) * S + (j % S)  # noqa: E731  ring i in 1..RINGS-1
+    top_pole, bot_pole = n_ring * S, n_ring * S + 1
+    verts = list(pos)
+    im = RINGS // 2
+    signed = lambda j: j if j <= S // 2 else j - S  # noqa: E731
+    slit = [j % S for j in range(-MOUTH_HALF + 1, MOUTH_HALF)]
+    lower_copy = {}
+    for j in slit:
+        t = signed(j) / MOUTH_HALF
+        gap = 0.0008 * (1.0 - t * t)
+        p = pos[vid(im, j)]
+        verts[vid(im, j)] = p + (0, 0, gap)
+        lower_copy[j] = len(verts)
+        verts.append(p - (0, 0, gap))
+    faces, mats = [], []
+    for i in range(1, n_ring):
+        for j in range(S):
+            a, b, c, d = vid(i, j), vid(i, j + 1), vid(i + 1, j + 1), vid(i + 1, j)
+            if i == im:  # faces just below the mouth line use the lower copies
+                a, b = lower_copy.get(j % S, a), lower_copy.get((j + 1) % S, b)
+            faces.append((a, d, c, b))
+    for j in range(S):
+        faces.append((top_pole, vid(1, j), vid(1, j + 1)))
+        faces.append((bot_pole, vid(n_ring, j + 1), vid(n_ring, j)))
+    mats = ["skin"] * len(faces)
+    # inner lip rows: roll each lip edge back into the mouth (corners shared)
+    corner_l, corner_r = vid(im, MOUTH_HALF), vid(im, -MOUTH_HALF)
+    lower_inner = []
+    for sign, edge in ((1.0, {j: vid(im, j) for j in slit}), (-1.0, lower_copy)):
+        prev = [corner_r] + [edge[j] for j in slit] + [corner_l]
+        for depth, lift, mat in ((0.004, 0.0015, "lips"), (0.009, 0.0025, "mouth")):
+            row = [corner_r]
+            for j in slit:
+                t = signed(j) / MOUTH_HALF
+                row.append(len(verts))
+                verts.append(verts[edge[j]] + np.array((0, depth, sign * lift)) * (1 - t * t))
+            row.append(corner_l)
+            if sign < 0:
+                lower_inner += row[1:-1]
+            for k in range(len(row) - 1):
+                quad = [prev[k], prev[k + 1], row[k + 1], row[k]]
+                faces.append(tuple(v for idx, v in enumerate(quad) if v not in quad[:idx]))
+                mats.append(mat)
+            prev = row
+    verts = np.array(verts) + CENTRE
+    lower = np.zeros(len(verts), bool)
+    lower[vid(im + 1, 0) : vid(n_ring, S - 1) + 1] = True
+    lower[bot_pole] = True
+    lower[list(lower_copy.values()) + lower_inner] = True
+    # face materials by position: lips, brows
+    for f, face in enumerate(faces):
+        if mats[f] != "skin":
+            continue
+        c = verts[list(face)].mean(0) - CENTRE
+        ax = abs(c[0])
+        if c[1] < -0.072 and (c[0] / 0.026) ** 2 + ((c[2] - MOUTH_Z) / 0.0125) ** 2 < 1.0:
+            mats[f] = "lips"
+        elif c[1] < -0.05 and 0.008 < ax < 0.052:
+            u = (ax - 0.008) / 0.044
+            mid = 0.040 + 0.009 * math.sin(math.pi * min(u * 1.3, 1.0))
+            if abs(c[2] - mid) < 0.0035 + 0.002 * (1 - u):
+                mats[f] = "brows"
+    return verts, faces, mats, lower
+
+
+def sphere_geometry(centre, radius, polar_deg, segments):
+    """Sphere with its pole toward -Y; polar_deg: ring angles from the front pole (exclusive of poles)."""
+    pol = np.radians(np.asarray(polar_deg, float))[:, None]
+    az = np.linspace(0, 2 * math.pi, segments, endpoint=False)[None, :]
+    d = np.stack(np.broadcast_arrays(np.sin(pol) * np.cos(az), -np.cos(pol), np.sin(pol) * np.sin(az)), -1)
+    verts = np.concatenate([d.reshape(-1, 3), [[0, -1, 0], [0, 1, 0]]]) * radius + centre
+    n_r, S = len(polar_deg), segments
+    front, back = n_r * S, n_r * S + 1
+    faces = []
+    for j in range(S):
+        j1 = (j + 1) % S
+        faces.append((front, j1, j))
+        faces.append((back, (n_r - 1) * S + j, (n_r - 1) * S + j1))
+        for i in range(n_r - 1):
+            faces.append((i * S + j, i * S + j1, (i + 1) * S + j1, (i + 1) * S + j))
+    return verts, faces
+
+
+def shell_geometry(centre, radius, pitch0, pitch1, yaw, n_pitch=10, n_yaw=16):
+    """Spherical patch around `centre`: pitch (deg, + up, 0 = forward -Y) x yaw (deg, +-yaw)."""
+    al = np.radians(np.linspace(pitch0, pitch1, n_pitch + 1))[:, None]
+    be = np.radians(np.linspace(-yaw, yaw, n_yaw + 1))[None, :]
+    d = np.stack(np.broadcast_arrays(np.sin(be) * np.cos(al), -np.cos(be) * np.cos(al), np.sin(al)), -1)
+    verts = d.reshape(-1, 3) * radius + centre
+    W = n_yaw + 1
+    faces = [(i * W + j, i * W + j + 1, (i + 1) * W + j + 1, (i + 1) * W + j)
+             for i in range(n_pitch) for j in range(n_yaw)]
+    return verts, faces
+
+
+# --------------------------------------------------------------------------- bpy assembly
+def _mesh_object(bpy, name, verts, faces, face_mats, materials, smooth=True):
+    import bmesh
+
+    mesh = bpy.data.meshes.new(name)
+    mesh.from_pydata([tuple(map(float, v)) for v in verts], [], [tuple(f) for f in faces])
+    names = sorted(set(face_mats), key=list(MATERIALS).index)
+    for n in names:
+        mesh.materials.append(materials[n])
+    mesh.polygons.foreach_set("material_index", [names.index(m) for m in face_mats])
+    bm = bmesh.new()
+    bm.from_mesh(mesh)
+    bmesh.ops.recalc_face_normals(bm, faces=bm.faces)
+    bm.to_mesh(mesh)
+    bm.free()
+    if smooth:
+        mesh.shade_smooth()
+    mesh.validate()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _build_armature(bpy):
+    arm_data = bpy.data.armatures.new("Armature")
+    arm = bpy.data.objects.new("Armature", arm_data)
+    bpy.context.scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    for name, parent, head, tail, _heat, _fall in bone_table():
+        eb = arm_data.edit_bones.new(name)
+        eb.head, eb.tail = tuple(head), tuple(tail)
+        direction = (tail - head) / np.linalg.norm(tail - head)
+        eb.align_roll(tuple(np.cross((1.0, 0.0, 0.0), direction)))  # local X = world +X
+        eb.use_deform = True
+        if parent:
+            eb.parent = arm_data.edit_bones[parent]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for pb in arm.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+    return arm
+
+
+def _attach(arm, obj, groups=None):
+    """Parent obj to arm with an Armature modifier; groups: {bone: [weights per vertex]}."""
+    obj.parent = arm
+    mod = obj.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    for bone, weights in (groups or {}).items():
+        vg = obj.vertex_groups.new(name=bone)
+        for i, w in enumerate(weights):
+            if w > 0.0:
+                vg.add([i], float(w), "REPLACE")
+
+
+def _segment_distance(p, a, b):
+    ba = b - a
+    h = np.clip(((p - a) @ ba) / (ba @ ba), 0.0, 1.0)
+    return np.linalg.norm(p - a - h[:, None] * ba, axis=1)
+
+
+def _localise_skin_weights(skin, lower):
+    """Read heat weights, confine facial bones to their falloff radius (excess to the parent), cut the
+    weights that leak across the mouth slit, normalise, write back."""
+    table = bone_table()
+    names = [b[0] for b in table]
+    n = len(skin.data.vertices)
+    W = np.zeros((n, len(names)))
+    gi = {vg.index: names.index(vg.name) for vg in skin.vertex_groups if vg.name in names}
+    for v in skin.data.vertices:
+        for g in v.groups:
+            if g.group in gi:
+                W[v.index, gi[g.group]] = g.weight
+    if (W.sum(1) <= 0).any():
+        raise RuntimeError(f"bone heat left {(W.sum(1) <= 0).sum()} skin vertices unweighted")
+    co = np.array([v.co for v in skin.data.vertices])
+    # the upper side of the slit must not follow the jaw chain, the lower side not lip.T
+    jaw_chain = [names.index("jaw"), names.index("lip.B")]
+    near_mouth = np.linalg.norm((co - CENTRE - (0, -0.08, MOUTH_Z)) / (1, 1, 1.5), axis=1) < 0.05
+    W[np.ix_(~lower & near_mouth, jaw_chain)] = 0.0
+    W[lower & near_mouth, names.index("lip.T")] = 0.0
+    for k in reversed(range(len(table))):  # children before parents
+        name, parent, head, tail, _heat, fall = table[k]
+        if fall is None or parent is None:
+            continue
+        r0, r1 = fall
+        t = np.clip((_segment_distance(co, head, tail) - r0) / (r1 - r0), 0.0, 1.0)
+        keep = W[:, k] * (1.0 - t * t * (3.0 - 2.0 * t))
+        W[:, names.index(parent)] += W[:, k] - keep
+        W[:, k] = keep
+    W /= W.sum(1, keepdims=True)
+    W[W < 1e-4] = 0.0
+    W /= W.sum(1, keepdims=True)
+    skin.vertex_groups.clear()
+    for k, name in enumerate(names):
+        vg = skin.vertex_groups.new(name=name)
+        for i in np.nonzero(W[:, k])[0]:
+            vg.add([int(i)], float(W[i, k]), "REPLACE")
+
+
+def build_sample_rig(out_path: str | pathlib.Path) -> None:
+    """Build the sample character in a fresh empty scene and save it as a .blend at out_path."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    materials = {}
+    for name, rgba in MATERIALS.items():
+        mat = bpy.data.materials.new(name)
+        mat.diffuse_color = rgba
+        materials[name] = mat
+
+    verts, faces, mats, lower = skin_geometry()
+    skin = _mesh_object(bpy, "Skin", verts, faces, mats, materials)
+    arm = _build_armature(bpy)
+
+    heat = {b[0]: b[4] for b in bone_table()}
+    for bone in arm.data.bones:
+        bone.use_deform = heat[bone.name]
+    bpy.ops.object.select_all(action="DESELECT")
+    skin.select_set(True)
+    arm.select_set(True)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.parent_set(type="ARMATURE_AUTO")
+    for bone in arm.data.bones:
+        bone.use_deform = True
+    _localise_skin_weights(skin, lower)
+
+    for side, sx in (("L", 1.0), ("R", -1.0)):
+        c = CENTRE + EYE_C * (sx, 1, 1)
+        polar = [6.5, 13.0, 19.5, 26.0, 32.0, *np.linspace(32.0, 180.0, 16)[1:-1]]
+        ev, ef = sphere_geometry(c, EYE_R, polar, 32)
+        ang = np.degrees(np.arccos(np.clip(-(ev - c)[:, 1] / EYE_R, -1, 1)))
+        emats = []
+        for f in ef:
+            a = ang[list(f)].max()
+            emats.append("pupil" if a <= 13.01 else "iris" if a <= 32.01 else "eye_white")
+        eye = _mesh_object(bpy, f"Eye.{side}", ev, ef, emats, materials)
+        _attach(arm, eye, {f"eye.{side}": np.ones(len(ev))})
+        for lid, (p0, p1, r) in (("T", (20.0, 105.0, EYE_R * 1.10)), ("B", (-105.0, -28.0, EYE_R * 1.07))):
+            lv, lf = shell_geometry(c, r, p0, p1, 80.0)
+            obj = _mesh_object(bpy, f"Lid.{lid}.{side}", lv, lf, ["skin"] * len(lf), materials)
+            _attach(arm, obj, {f"lid.{lid}.{side}": np.ones(len(lv))})
+
+    mc = CENTRE + (0.0, -0.064, MOUTH_Z - 0.006)
+    polar = np.linspace(0.0, 180.0, 17)[1:-1]
+    bv, bf = sphere_geometry(mc, 1.0, polar, 32)
+    bv = (bv - mc) * (0.024, 0.019, 0.021) + mc
+    t = np.clip((CENTRE[2] + MOUTH_Z + 0.002 - bv[:, 2]) / 0.010, 0.0, 1.0)
+    w_jaw = t * t * (3.0 - 2.0 * t)
+    bag = _mesh_object(bpy, "MouthCavity", bv, bf, ["mouth"] * len(bf), materials)
+    _attach(arm, bag, {"head": 1.0 - w_jaw, "jaw": w_jaw})
+
+    for obj in bpy.data.objects:
+        obj.select_set(False)
+    bpy.context.view_layer.objects.active = arm
+    out = pathlib.Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out.resolve()), compress=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Build rigfit's deterministic sample face rig (.blend).")
+    parser.add_argument("--out", required=True, help="output .blend path")
+    args = parser.parse_args(argv)
+    build_sample_rig(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""rigfit's fitting methods (PyTorch). Talks to render workers through rigfit_proto; never imports bpy."""
