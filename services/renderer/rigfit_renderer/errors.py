@@ -1,8 +1,10 @@
 """The renderer's exceptions. Pure Python: importing this never imports bpy."""
 from __future__ import annotations
 
+from rigfit_proto.errors import RigfitError
 
-class RigfitRendererError(Exception):
+
+class RigfitRendererError(RigfitError):
     """Base of every error the renderer raises on purpose (anything else is a bug)."""
 
 

@@ -70,6 +70,21 @@ def _limits(pb: bpy.types.PoseBone) -> tuple[list, list]:
     return loc, rot
 
 
+_FOLLOW_TYPES = {"COPY_TRANSFORMS", "COPY_LOCATION", "COPY_ROTATION", "COPY_SCALE", "STRETCH_TO", "DAMPED_TRACK",
+                 "TRACK_TO", "LOCKED_TRACK", "CHILD_OF", "IK", "ARMATURE", "SPLINE_IK", "TRANSFORM"}
+
+
+def _follows_bones(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> bool:
+    """True when an active constraint makes the bone follow another bone of the same rig."""
+    for c in pb.constraints:
+        if c.mute or c.influence == 0 or c.type not in _FOLLOW_TYPES:
+            continue
+        targets = [t.target for t in c.targets] if c.type == "ARMATURE" else [getattr(c, "target", None)]
+        if any(t == arm for t in targets):
+            return True
+    return False
+
+
 def _render_settings(meshes: list[str]) -> RenderSettings:
     textured = any(
         n.type == "TEX_IMAGE" and n.image is not None
@@ -144,6 +159,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             reason = naming.name_exclusion(b)
             if reason is None and rigify_like and naming.is_mechanism(b):
                 reason = "control-rig mechanism bone (MCH-/ORG-)"
+            if reason is None and _follows_bones(arm.pose.bones[b], arm):
+                reason = "follows constraints: driven by other bones, not a control"
             if reason and not forced:
                 excluded.append(ExcludedBone(name=b, reason=reason))
             else:

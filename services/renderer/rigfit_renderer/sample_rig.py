@@ -115,14 +115,14 @@ def _mirror(p):
 def head_sdf(p: np.ndarray) -> np.ndarray:
     """Signed distance (approximate, metres) of the head surface; p relative to CENTRE, shape (..., 3)."""
     m = _mirror(p)
-    d = _ellipsoid(p, (0, 0.012, 0.02), (0.074, 0.097, 0.100))  # skull
-    d = _smin(d, _ellipsoid(p, (0, -0.028, 0.0), (0.066, 0.058, 0.080)), 0.015)  # face plate
-    d = _smin(d, _ellipsoid(p, (0, -0.030, -0.068), (0.055, 0.060, 0.055)), 0.02)  # jaw
+    d = _ellipsoid(p, (0, 0.012, 0.02), (0.077, 0.097, 0.100))  # skull
+    d = _smin(d, _ellipsoid(p, (0, -0.028, 0.0), (0.068, 0.058, 0.080)), 0.015)  # face plate
+    d = _smin(d, _ellipsoid(p, (0, -0.030, -0.068), (0.058, 0.060, 0.055)), 0.02)  # jaw
     d = _smin(d, _ellipsoid(p, (0, -0.056, -0.066), (0.033, 0.038, 0.028)), 0.01)  # muzzle
-    d = _smin(d, _ellipsoid(p, (0, -0.070, -0.108), (0.019, 0.017, 0.016)), 0.012)  # chin
-    d = _smin(d, _capsule(p, (0, 0.018, -0.24), (0, 0.018, -0.03), 0.046), 0.02)  # neck
+    d = _smin(d, _ellipsoid(p, (0, -0.068, -0.106), (0.022, 0.016, 0.014)), 0.016)  # chin
+    d = _smin(d, _capsule(p, (0, 0.018, -0.20), (0, 0.018, -0.03), 0.047), 0.02)  # neck
     d = _smin(d, _capsule(m, (0.004, -0.078, 0.041), (0.050, -0.062, 0.043), 0.009), 0.012)  # brow
-    d = _smin(d, _ellipsoid(m, (0.045, -0.056, -0.020), (0.027, 0.028, 0.024)), 0.015)  # cheek
+    d = _smin(d, _ellipsoid(m, (0.045, -0.056, -0.016), (0.025, 0.026, 0.022)), 0.018)  # cheek
     d = _smin(d, _ellipsoid(m, (0.073, 0.012, -0.002), (0.012, 0.017, 0.028)), 0.008)  # ear
     d = _smin(d, _capsule(p, (0, -0.083, 0.016), (0, -0.103, -0.026), 0.0075), 0.008)  # nose ridge
     d = _smin(d, _ellipsoid(p, (0, -0.093, -0.031), (0.014, 0.013, 0.010)), 0.006)  # nose tip
@@ -135,9 +135,10 @@ def head_sdf(p: np.ndarray) -> np.ndarray:
 
 
 def _surface_along(origin, dirs, r_max=0.35, step=0.0015):
-    """Outermost point where each ray origin + t*dir crosses the head surface."""
+    """Outermost point where each ray origin + t*dir (t in [0, r_max]) crosses the head surface."""
     ts = np.arange(r_max, 0.0, -step)
-    pts = origin + ts[None, :, None] * dirs[:, None, :]
+    origin = np.broadcast_to(np.asarray(origin, float), dirs.shape)
+    pts = origin[:, None, :] + ts[None, :, None] * dirs[:, None, :]
     inside = head_sdf(pts) < 0.0
     first = np.argmax(inside, axis=1)  # first inside sample marching inward
     hi, lo = ts[first] + step, ts[first]  # hi outside, lo inside
@@ -158,7 +159,7 @@ def _warped_angles(n, span, centre, width, gain):
 
 # --------------------------------------------------------------------------- geometry builders
 def skin_geometry():
-    """Skin mesh as (verts (N,3) world, faces list, face material names, lower-side vertex mask)."""
+    """Skin mesh: (verts (N,3) world, faces, face material names, mask of vertices below the slit)."""
     half = math.pi / 2
     top = _warped_angles(RINGS // 2, half, math.radians(50), math.radians(30), 1.5)  # crown -> mouth
     bot = half + _warped_angles(RINGS // 2, half, 0.0, math.radians(25), 1.0)  # mouth -> neck base
@@ -181,7 +182,7 @@ def skin_geometry():
     lower_copy = {}
     for j in slit:
         t = signed(j) / MOUTH_HALF
-        gap = 0.0008 * (1.0 - t * t)
+        gap = 0.0011 * (1.0 - t * t)
         p = pos[vid(im, j)]
         verts[vid(im, j)] = p + (0, 0, gap)
         lower_copy[j] = len(verts)
@@ -221,20 +222,24 @@ def skin_geometry():
     lower[vid(im + 1, 0) : vid(n_ring, S - 1) + 1] = True
     lower[bot_pole] = True
     lower[list(lower_copy.values()) + lower_inner] = True
-    # face materials by position: lips, brows
-    for f, face in enumerate(faces):
-        if mats[f] != "skin":
-            continue
+    for f, face in enumerate(faces):  # lip colour around the mouth line
         c = verts[list(face)].mean(0) - CENTRE
-        ax = abs(c[0])
-        if c[1] < -0.072 and (c[0] / 0.026) ** 2 + ((c[2] - MOUTH_Z) / 0.0125) ** 2 < 1.0:
+        if mats[f] == "skin" and c[1] < -0.072 and (c[0] / 0.026) ** 2 + ((c[2] - MOUTH_Z) / 0.0125) ** 2 < 1:
             mats[f] = "lips"
-        elif c[1] < -0.05 and 0.008 < ax < 0.052:
-            u = (ax - 0.008) / 0.044
-            mid = 0.040 + 0.009 * math.sin(math.pi * min(u * 1.3, 1.0))
-            if abs(c[2] - mid) < 0.0035 + 0.002 * (1 - u):
-                mats[f] = "brows"
     return verts, faces, mats, lower
+
+
+def brow_geometry(sx):
+    """Brow strip (verts world, faces) laid 0.8 mm in front of the skin on side sx (+1 left, -1 right)."""
+    u = np.linspace(0.0, 1.0, 21)[:, None]
+    x = 0.009 + 0.043 * u
+    z = 0.047 + 0.007 * np.sin(np.pi * np.minimum(1.25 * u, 1.0)) - 0.004 * u * u
+    h = 0.0042 - 0.0022 * u
+    pts = np.stack(np.broadcast_arrays(sx * x, 0.0, z + h * np.array([[-1.0, 0.0, 1.0]])), -1).reshape(-1, 3)
+    dirs = np.broadcast_to((0.0, -1.0, 0.0), pts.shape)
+    verts = _surface_along(pts, dirs, r_max=0.15) + (0, -0.0008, 0) + CENTRE
+    faces = [(i * 3 + k, i * 3 + k + 1, i * 3 + k + 4, i * 3 + k + 3) for i in range(20) for k in range(2)]
+    return verts, faces
 
 
 def sphere_geometry(centre, radius, polar_deg, segments):
@@ -330,7 +335,7 @@ def _segment_distance(p, a, b):
 
 def _localise_skin_weights(skin, lower):
     """Read heat weights, confine facial bones to their falloff radius (excess to the parent), cut the
-    weights that leak across the mouth slit, normalise, write back."""
+    weights that leak across the mouth slit, normalise, write back; return (rest coords, {bone: weights})."""
     table = bone_table()
     names = [b[0] for b in table]
     n = len(skin.data.vertices)
@@ -365,6 +370,7 @@ def _localise_skin_weights(skin, lower):
         vg = skin.vertex_groups.new(name=name)
         for i in np.nonzero(W[:, k])[0]:
             vg.add([int(i)], float(W[i, k]), "REPLACE")
+    return co, {name: W[:, k] for k, name in enumerate(names)}
 
 
 def build_sample_rig(out_path: str | pathlib.Path) -> None:
@@ -372,6 +378,7 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
     import bpy
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.context.scene.view_settings.view_transform = "Standard"  # flat colours read as set
     materials = {}
     for name, rgba in MATERIALS.items():
         mat = bpy.data.materials.new(name)
@@ -392,7 +399,7 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
     bpy.ops.object.parent_set(type="ARMATURE_AUTO")
     for bone in arm.data.bones:
         bone.use_deform = True
-    _localise_skin_weights(skin, lower)
+    skin_co, skin_w = _localise_skin_weights(skin, lower)
 
     for side, sx in (("L", 1.0), ("R", -1.0)):
         c = CENTRE + EYE_C * (sx, 1, 1)
@@ -403,17 +410,23 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
         for f in ef:
             a = ang[list(f)].max()
             emats.append("pupil" if a <= 13.01 else "iris" if a <= 32.01 else "eye_white")
+        bv, bf = brow_geometry(sx)  # brows copy the weights of the nearest skin vertex
+        near = np.argmin(((bv[:, None, :] - skin_co[None, :, :]) ** 2).sum(-1), axis=1)
+        brow = _mesh_object(bpy, f"Brow.{side}", bv, bf, ["brows"] * len(bf), materials)
+        _attach(arm, brow, {b: w[near] for b, w in skin_w.items() if w[near].any()})
         eye = _mesh_object(bpy, f"Eye.{side}", ev, ef, emats, materials)
         _attach(arm, eye, {f"eye.{side}": np.ones(len(ev))})
         for lid, (p0, p1, r) in (("T", (20.0, 105.0, EYE_R * 1.10)), ("B", (-105.0, -28.0, EYE_R * 1.07))):
             lv, lf = shell_geometry(c, r, p0, p1, 80.0)
-            obj = _mesh_object(bpy, f"Lid.{lid}.{side}", lv, lf, ["skin"] * len(lf), materials)
+            edge = range(16) if lid == "T" else range(len(lf) - 16, len(lf))  # dark lash line at the rim
+            lmats = ["brows" if f in edge else "skin" for f in range(len(lf))]
+            obj = _mesh_object(bpy, f"Lid.{lid}.{side}", lv, lf, lmats, materials)
             _attach(arm, obj, {f"lid.{lid}.{side}": np.ones(len(lv))})
 
-    mc = CENTRE + (0.0, -0.064, MOUTH_Z - 0.006)
+    mc = CENTRE + (0.0, -0.056, MOUTH_Z - 0.006)
     polar = np.linspace(0.0, 180.0, 17)[1:-1]
     bv, bf = sphere_geometry(mc, 1.0, polar, 32)
-    bv = (bv - mc) * (0.024, 0.019, 0.021) + mc
+    bv = (bv - mc) * (0.030, 0.028, 0.024) + mc
     t = np.clip((CENTRE[2] + MOUTH_Z + 0.002 - bv[:, 2]) / 0.010, 0.0, 1.0)
     w_jaw = t * t * (3.0 - 2.0 * t)
     bag = _mesh_object(bpy, "MouthCavity", bv, bf, ["mouth"] * len(bf), materials)

@@ -1,0 +1,136 @@
+"""`rigfit`: the command line of shared/docs/CONTRACT.md.
+
+One parser for every verb. Each verb's work lives in its service package and is imported only when
+that verb runs (so `rigfit --help` and the gateway never import bpy). Every flag can also come from
+the environment as RIGFIT_<FLAG> (`--head-bone` -> RIGFIT_HEAD_BONE); a flag on the command line wins.
+Errors: one line on stderr, exit 1 (no traceback unless --debug).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+
+from rigfit_proto.errors import RigfitError
+
+from . import __version__
+
+PLANNED = {
+    "fit": "fit frames to the rig",
+    "up": "the whole local stack",
+    "keys": "API keys",
+    "curve": "CURVE key pairs",
+    "broker": "the render broker",
+    "trainer": "a trainer claiming frames",
+    "api": "the gateway",
+}
+
+
+def _env(parser: argparse.ArgumentParser) -> None:
+    """Defaults from RIGFIT_<FLAG> for every optional flag of `parser`."""
+    for action in parser._actions:  # noqa: SLF001 - argparse has no public accessor
+        for opt in action.option_strings:
+            if opt.startswith("--") and opt not in ("--help",):
+                var = "RIGFIT_" + opt[2:].upper().replace("-", "_")
+                if var in os.environ:
+                    val = os.environ[var]
+                    if isinstance(action, argparse._StoreTrueAction):  # noqa: SLF001
+                        val = val.strip().lower() in ("1", "true", "yes", "on")
+                    elif action.type is not None:
+                        val = action.type(val)
+                    action.default = val
+                    action.required = False
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rigfit", description="Puts an actor's facial performance onto any bone rig.")
+    p.add_argument("--version", action="version", version=f"rigfit {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    def add(name: str, help_: str) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help_, description=help_)
+        sp.add_argument("--debug", action="store_true", help="show tracebacks")
+        sp.add_argument("--verbose", action="store_true", help="show Blender's own output")
+        return sp
+
+    r = add("register", "import a rig and register it (registration.json, neutral.png, impact maps)")
+    r.add_argument("rig", metavar="RIG", help=".blend, .fbx, .glb, .gltf, .vrm, or a .zip holding one")
+    r.add_argument("--out", required=True, metavar="DIR")
+    r.add_argument("--armature", metavar="NAME")
+    r.add_argument("--head-bone", metavar="NAME")
+    r.add_argument("--include", metavar="REGEX", help="bones to consider even if excluded by default")
+    r.add_argument("--exclude", metavar="REGEX", help="bones never to use as controls")
+    r.add_argument("--resolution", type=int, default=256, help="square render size in pixels (default 256)")
+
+    d = add("render", "render one pose through the same image path as neutral.png")
+    d.add_argument("rig", metavar="RIG_OR_REG")
+    d.add_argument("--pose", required=True, metavar="POSE.json")
+    d.add_argument("--out", required=True, metavar="IMG.png")
+
+    w = add("renderer", "one render worker pulling work from a broker")
+    w.add_argument("--connect", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
+    w.add_argument("--curve-dir", metavar="DIR")
+    w.add_argument("--heartbeat", type=float, default=1.0, metavar="S")
+
+    for name, help_ in PLANNED.items():
+        sp = add(name, f"{help_} (not in this version yet)")
+        sp.add_argument("rest", nargs=argparse.REMAINDER)
+
+    for sp in sub.choices.values():
+        _env(sp)
+    return p
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.command == "register":
+        from rigfit_renderer import commands
+
+        if args.resolution < 16 or args.resolution > 4096:
+            raise RigfitError("--resolution must be between 16 and 4096")
+        summary = commands.register(args.rig, args.out, armature=args.armature, head_bone=args.head_bone,
+                                    include=args.include, exclude=args.exclude, resolution=args.resolution,
+                                    verbose=args.verbose)
+        print(json.dumps(summary, indent=2))
+        for w in summary["warnings"]:
+            print(f"rigfit: warning: {w}", file=sys.stderr)
+        return 0
+    if args.command == "render":
+        from rigfit_renderer import commands
+
+        print(commands.render(args.rig, args.pose, args.out, verbose=args.verbose))
+        return 0
+    if args.command == "renderer":
+        from rigfit_renderer import commands
+
+        if args.curve_dir:
+            raise RigfitError("--curve-dir: CURVE authentication is not in this version yet; bind the broker on loopback")
+        commands.serve(args.connect, heartbeat_s=args.heartbeat, verbose=args.verbose)
+        return 0
+    raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        return 130
+    except (RigfitError, ValueError, OSError) as e:
+        if args.debug:
+            raise
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"rigfit: error: {msg}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
