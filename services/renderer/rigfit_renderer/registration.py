@@ -159,8 +159,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             reason = naming.name_exclusion(b)
             if reason is None and rigify_like and naming.is_mechanism(b):
                 reason = "control-rig mechanism bone (MCH-/ORG-)"
-            if reason is None and _follows_bones(arm.pose.bones[b], arm):
-                reason = "follows constraints: driven by other bones, not a control"
+            if reason is None and rigify_like and b.startswith("DEF-"):
+                reason = "deform bone of a control rig (DEF-): its controls move it"
             if reason and not forced:
                 excluded.append(ExcludedBone(name=b, reason=reason))
             else:
@@ -175,7 +175,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
                 pb = arm.pose.bones[b]
                 if b not in weighted and not tree.children(b):
                     reason = "unweighted end/tip leaf"
-                elif len(pb.constraints):
+                elif _follows_bones(pb, arm):
                     reason = "follows constraints: its own channels move nothing"
                 else:
                     reason = "moves no face vertices"

@@ -386,6 +386,7 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
         materials[name] = mat
 
     verts, faces, mats, lower = skin_geometry()
+    n_grid = SEGMENTS * (RINGS - 1) + 2 * MOUTH_HALF + 1  # skin vertices before the inner lip rows
     skin = _mesh_object(bpy, "Skin", verts, faces, mats, materials)
     arm = _build_armature(bpy)
 
@@ -423,14 +424,25 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
             obj = _mesh_object(bpy, f"Lid.{lid}.{side}", lv, lf, lmats, materials)
             _attach(arm, obj, {f"lid.{lid}.{side}": np.ones(len(lv))})
 
+    # mouth cavity = a bag behind the slit (head/jaw split by height) + a lining 3.5 mm inside the skin
+    # around the mouth (weights of the skin vertex it copies), so every view through the lips ends dark
     mc = CENTRE + (0.0, -0.056, MOUTH_Z - 0.006)
-    polar = np.linspace(0.0, 180.0, 17)[1:-1]
-    bv, bf = sphere_geometry(mc, 1.0, polar, 32)
+    bv, bf = sphere_geometry(mc, 1.0, np.linspace(0.0, 180.0, 17)[1:-1], 32)
     bv = (bv - mc) * (0.030, 0.028, 0.024) + mc
     t = np.clip((CENTRE[2] + MOUTH_Z + 0.002 - bv[:, 2]) / 0.010, 0.0, 1.0)
-    w_jaw = t * t * (3.0 - 2.0 * t)
-    bag = _mesh_object(bpy, "MouthCavity", bv, bf, ["mouth"] * len(bf), materials)
-    _attach(arm, bag, {"head": 1.0 - w_jaw, "jaw": w_jaw})
+    w_bag = {b: np.zeros(len(bv)) for b in skin_w}
+    w_bag["jaw"] = t * t * (3.0 - 2.0 * t)
+    w_bag["head"] = 1.0 - w_bag["jaw"]
+    rel = (skin_co - CENTRE - (0.0, -0.085, MOUTH_Z)) / (1.0, 1.3, 1.0)
+    sel = np.nonzero((np.linalg.norm(rel, axis=1) < 0.05) & (np.arange(len(skin_co)) < n_grid))[0]
+    remap = {int(i): len(bv) + k for k, i in enumerate(sel)}
+    normals = np.array([skin.data.vertices[int(i)].normal for i in sel])
+    lv = skin_co[sel] - 0.0035 * normals
+    lf = [tuple(remap[v] for v in p.vertices) for p in skin.data.polygons if all(v in remap for v in p.vertices)]
+    cv, cf = np.concatenate([bv, lv]), bf + lf
+    cw = {b: np.concatenate([w_bag[b], w[sel]]) for b, w in skin_w.items()}
+    bag = _mesh_object(bpy, "MouthCavity", cv, cf, ["mouth"] * len(cf), materials)
+    _attach(arm, bag, {b: w for b, w in cw.items() if w.any()})
 
     for obj in bpy.data.objects:
         obj.select_set(False)
