@@ -69,3 +69,47 @@ def canary_blend(tmp_path) -> tuple[Path, Path]:
     assert out.is_file()
     assert not marker.exists(), "the canary ran while it was being built"
     return out, marker
+
+
+SHARED_RIGS = REPO.parent / "shared" / "rigs"
+RIG_FILES = {
+    "kaiju": SHARED_RIGS / "kaiju" / "kaiju-base.glb",
+    "godette": SHARED_RIGS / "godette" / "Godette_vrm_v4.vrm",
+}
+
+
+def rigfit_cli() -> Path:
+    """The installed `rigfit` command of this interpreter's environment."""
+    return Path(sys.executable).parent / "rigfit"
+
+
+@pytest.fixture(scope="session")
+def sample_rig_blend(tmp_path_factory) -> Path:
+    """The generated sample rig: the one setup made (var/sample), else built now."""
+    made = REPO / "var" / "sample" / "sample_rig.blend"
+    if made.is_file():
+        return made
+    out = tmp_path_factory.mktemp("sample") / "sample_rig.blend"
+    run_python(["-m", "rigfit_renderer.sample_rig", "--out", out], timeout=300)
+    return out
+
+
+@pytest.fixture(scope="session")
+def registered(request, tmp_path_factory):
+    """`registered(name)` -> registration folder of "sample", "kaiju", "godette" or "rigify", made once."""
+    files = dict(RIG_FILES)
+    done: dict[str, Path] = {}
+
+    def get(name: str) -> Path:
+        if name not in done:
+            if name in ("sample", "rigify"):
+                files[name] = request.getfixturevalue(f"{name}_blend" if name == "rigify" else "sample_rig_blend")
+            out = tmp_path_factory.mktemp(f"reg-{name}")
+            proc = subprocess.run([str(rigfit_cli()), "register", str(files[name]), "--out", str(out)],
+                                  capture_output=True, text=True, timeout=300, env=subprocess_env())
+            if proc.returncode != 0:
+                pytest.fail(f"register {name} failed: {proc.stderr[-3000:]}")
+            done[name] = out
+        return done[name]
+
+    return get

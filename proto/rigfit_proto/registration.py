@@ -52,7 +52,8 @@ class FacialControl(_Open):
     parent: str | None
     weighted: bool
     vertices: int
-    impact_map: str
+    impact_map: str  # own normalised weights (0 everywhere for an unweighted control)
+    influence_map: str | None = None  # what moving the control moves (via children, constraints), max = 1
     search_space: SearchSpace
     kind: Literal["bone", "eye"] = "bone"
     moves_vertices: int = 0

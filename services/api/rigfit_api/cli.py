@@ -29,6 +29,13 @@ PLANNED = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error format: usage errors are one line on stderr too (exit 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"rigfit: error: {message} (see `{self.prog} --help`)\n")
+
+
 def _env(parser: argparse.ArgumentParser) -> None:
     """Defaults from RIGFIT_<FLAG> for every optional flag of `parser`."""
     for action in parser._actions:  # noqa: SLF001 - argparse has no public accessor
@@ -40,13 +47,16 @@ def _env(parser: argparse.ArgumentParser) -> None:
                     if isinstance(action, argparse._StoreTrueAction):  # noqa: SLF001
                         val = val.strip().lower() in ("1", "true", "yes", "on")
                     elif action.type is not None:
-                        val = action.type(val)
+                        try:
+                            val = action.type(val)
+                        except (TypeError, ValueError):
+                            parser.error(f"{var}={val!r} is not a valid value for {opt}")
                     action.default = val
                     action.required = False
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rigfit", description="Puts an actor's facial performance onto any bone rig.")
+    p = _Parser(prog="rigfit", description="Puts an actor's facial performance onto any bone rig.")
     p.add_argument("--version", action="version", version=f"rigfit {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 

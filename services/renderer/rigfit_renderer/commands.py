@@ -54,7 +54,8 @@ def register(rig: str, out: str, *, armature=None, head_bone=None, include=None,
              resolution: int = 256, verbose: bool = False) -> dict:
     """Register `rig` into `out`; returns a summary dict (also printed by the CLI)."""
     out_dir = Path(out)
-    if out_dir.exists() and any(out_dir.iterdir()) and not is_registration(out_dir):
+    # a folder holding only the blender.log of an earlier failed run counts as empty (so a retry works)
+    if out_dir.exists() and any(p.name != "blender.log" for p in out_dir.iterdir()) and not is_registration(out_dir):
         raise RigfitRendererError(f"{out_dir} exists and is not a registration folder: choose an empty or new --out")
     out_dir.mkdir(parents=True, exist_ok=True)
     with blender_output(verbose, out_dir / "blender.log"):

@@ -1,4 +1,5 @@
-"""Impact maps: each control's own normalised vertex weights seen from the registration camera.
+"""Impact maps: each control's own normalised vertex weights seen from the registration camera,
+and influence maps: how far each vertex moves when the control is probed (normalised to 1).
 
 Method (no weight-paint viewport in background mode, see BLENDER_NOTES): weights go into a float
 colour attribute (POINT domain), three bones per render in R, G, B, with flat light, colour type
@@ -17,7 +18,6 @@ import bpy
 import numpy as np
 
 from .render import render_raw16
-from .rigdata import MeshWeights
 
 ATTR = "rigfit_impact"
 
@@ -53,23 +53,28 @@ def _prepare(scene: bpy.types.Scene) -> list[bpy.types.Object]:
     return objs
 
 
-def render_impact_maps(scene: bpy.types.Scene, weights: list[MeshWeights], bones: list[str],
-                       out_dir: Path, files: dict[str, str]) -> None:
-    """Write `out_dir/files[bone]` for every bone: (H, W) uint16 grayscale PNG."""
+def render_vertex_maps(scene: bpy.types.Scene, meshes: list[tuple[str, int]], maps: list[tuple[str, np.ndarray]],
+                       out_dir: Path) -> None:
+    """Write each `out_dir/path` as a (H, W) uint16 grayscale PNG of per-vertex values in [0, 1].
+
+    meshes: (mesh object name, vertex count) in the order the (N,) value arrays concatenate them.
+    """
     import cv2
 
     _prepare(scene)
-    (out_dir / "impact").mkdir(parents=True, exist_ok=True)
-    for start in range(0, len(bones), 3):
-        group = bones[start:start + 3]
-        for mw in weights:
-            data = bpy.data.objects[mw.mesh].data
-            rgba = np.zeros((mw.weights.shape[0], 4), np.float32)
+    for sub in {Path(p).parent for p, _ in maps}:
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    offsets = np.cumsum([0] + [n for _, n in meshes])
+    for start in range(0, len(maps), 3):
+        group = maps[start:start + 3]
+        for (mesh, n), lo in zip(meshes, offsets):
+            rgba = np.zeros((n, 4), np.float32)
             rgba[:, 3] = 1.0
-            for ch, bone in enumerate(group):
-                rgba[:, ch] = mw.column(bone)
+            for ch, (_, values) in enumerate(group):
+                rgba[:, ch] = np.clip(values[lo:lo + n], 0.0, 1.0)
+            data = bpy.data.objects[mesh].data
             data.color_attributes[ATTR].data.foreach_set("color", rgba.ravel())
             data.update()
         img = render_raw16(scene)  # (H, W, 3) uint16
-        for ch, bone in enumerate(group):
-            cv2.imwrite(str(out_dir / files[bone]), np.ascontiguousarray(img[:, :, ch]))
+        for ch, (path, _) in enumerate(group):
+            cv2.imwrite(str(out_dir / path), np.ascontiguousarray(img[:, :, ch]))

@@ -13,6 +13,7 @@ import hashlib
 import shutil
 import stat
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -84,7 +85,12 @@ def safe_extract(zip_path: Path, dest: Path) -> Path:
         if len(rigs) > 1:
             raise RigImportError(f"{zip_path.name} holds {len(rigs)} rig files ({', '.join(rigs[:5])}): keep one")
         dest.mkdir(parents=True, exist_ok=True)
-        zf.extractall(dest)
+        try:
+            zf.extractall(dest)
+        except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as e:
+            # damaged data (bad CRC, broken deflate stream), encrypted or unsupported-method entries
+            raise RigImportError(f"{zip_path.name} cannot be extracted ({str(e).splitlines()[0] if str(e) else type(e).__name__}): "
+                                 "re-create the archive (unencrypted, deflate or stored)") from None
     return dest / rigs[0]
 
 

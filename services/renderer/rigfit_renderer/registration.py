@@ -26,7 +26,7 @@ from rigfit_proto.registration import (
 from . import geometry, naming, search_space
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
-from .impact import impact_filename, render_impact_maps
+from .impact import impact_filename, render_vertex_maps
 from .images import write_png
 from .importer import import_rig
 from .probe import probe_bones
@@ -208,7 +208,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             own = own_weight(weights, b)
             facial.append(FacialControl(
                 name=b, parent=tree.parent[b], weighted=bool(own.max(initial=0) > 0), vertices=int((own > 0).sum()),
-                impact_map=impact_filename(b, taken),
+                impact_map=(imp := impact_filename(b, taken)), influence_map="influence/" + imp[len("impact/"):],
                 search_space=SearchSpace(**search_space.search_space(face_height, info)),
                 kind="eye" if info.is_eye else "bone",
                 moves_vertices=int(((p.location > tol) | (p.rotation > tol)).sum())))
@@ -238,7 +238,12 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
     engine = BlenderEngine()
     engine.load(out)
     write_png(out / "neutral.png", engine.render_pose(Pose()))
-    render_impact_maps(bpy.context.scene, weights, controls, out, {c.name: c.impact_map for c in facial})
+    layers = []
+    for c in facial:
+        layers.append((c.impact_map, own_weight(weights, c.name)))
+        move = np.maximum(probes[c.name].location, probes[c.name].rotation)
+        layers.append((c.influence_map, move / max(float(move.max()), 1e-12)))
+    render_vertex_maps(bpy.context.scene, [(mw.mesh, mw.weights.shape[0]) for mw in weights], layers, out)
     for w in reg.warnings:
         log.warning("%s", w)
     return reg

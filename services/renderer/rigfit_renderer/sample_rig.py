@@ -6,10 +6,12 @@ Contract of the file written by `build_sample_rig(out_path)`:
   the same vertices, vertex-group weights and bones.
 * The character faces -Y, +Z is up, the head is about 0.25 m tall with its centre near z = 1.6 m;
   the character's left (``.L``) is +X.
-* Meshes: ``Skin`` (skull, brow ridge, brows, nose, cheeks, lips, chin, ears, neck stump; one connected
-  mesh with a slit between the lips), ``MouthCavity`` (near-black bag behind the slit), ``Eye.L/R``
-  (white with a dark iris and pupil), ``Lid.T.L``, ``Lid.B.L``, ``Lid.T.R``, ``Lid.B.R`` (shells just
-  outside the eyeballs). Every mesh is parented to ``Armature`` and has one Armature modifier using it.
+* Meshes: ``Skin`` (skull, brow ridge, nose, cheeks, lips, chin, ears, neck stump: one connected mesh
+  with a slit between the lips whose edges roll inward), ``Brow.L/R`` (dark strips on the skin),
+  ``MouthCavity`` (near-black bag behind the slit plus a lining just inside the skin around the mouth, so
+  the open mouth shows dark from any angle), ``Eye.L/R`` (white with a dark iris and pupil facing -Y),
+  ``Lid.T.L``, ``Lid.B.L``, ``Lid.T.R``, ``Lid.B.R`` (shells just outside the eyeballs, dark rim).
+  Every mesh is parented to ``Armature`` and has one Armature modifier using it.
 * Materials carry flat ``diffuse_color`` values for Workbench ``color_type='MATERIAL'``.
 * ``Armature``: deform bones only, no constraints or drivers; ``root > neck > head > facial bones``, with
   ``lip.B`` a child of ``jaw``. Rest pose is the neutral face; pose channels are identity, rotation mode
@@ -17,10 +19,12 @@ Contract of the file written by `build_sample_rig(out_path)`:
   forward-pointing bone downward: it opens ``jaw``, lowers the gaze of ``eye.*``, closes ``lid.T.*``
   (fully at about +30 degrees); ``lid.B.*`` closes with a negative rotation (about -25 degrees).
   Eye and lid bones have their heads at the eyeball centre.
-* Weights: the skin is weighted by bone heat (ARMATURE_AUTO) with ``root``, eye and lid bones excluded,
-  then each facial bone's weights are limited to a radius around the bone (the removed weight goes to
-  the bone's parent) and normalised. Eyeballs and lids are rigid (100 % to their bone); the mouth cavity
-  is explicitly split between ``head`` (upper part) and ``jaw`` (lower part).
+* Weights: the skin is weighted by bone heat (ARMATURE_AUTO) with ``root``, eye and lid bones excluded;
+  then weight leaking across the slit is cut (upper lip never follows ``jaw``/``lip.B``, lower lip never
+  ``lip.T``), each facial bone is confined to a radius around itself (the removed weight goes to its
+  parent) and the result is normalised. Brows and the cavity lining copy the weights of the nearest /
+  underlying skin vertex; eyeballs and lids are rigid (100 % to their bone); the cavity bag is split
+  explicitly between ``head`` (upper part) and ``jaw`` (lower part).
 """
 
 from __future__ import annotations
@@ -154,14 +158,14 @@ def _warped_angles(n, span, centre, width, gain):
     a = np.linspace(0.0, span, 4001)
     cdf = np.concatenate([[0.0], np.cumsum(1.0 + gain * np.exp(-(((a[1:] - centre) / width) ** 2)))])
     cdf /= cdf[-1]
-    return np.interp(np.linspace(0.0, 1.0, n + 1), cdf, np.concatenate([a, [span]])[: len(cdf)])
+    return np.interp(np.linspace(0.0, 1.0, n + 1), cdf, a)
 
 
 # --------------------------------------------------------------------------- geometry builders
 def skin_geometry():
     """Skin mesh: (verts (N,3) world, faces, face material names, mask of vertices below the slit)."""
     half = math.pi / 2
-    top = _warped_angles(RINGS // 2, half, math.radians(50), math.radians(30), 1.5)  # crown -> mouth
+    top = _warped_angles(RINGS // 2, half, math.radians(70), math.radians(40), 1.5)  # crown -> mouth
     bot = half + _warped_angles(RINGS // 2, half, 0.0, math.radians(25), 1.0)  # mouth -> neck base
     phi = np.concatenate([top, bot[1:]])[1:-1]  # ring polar angles, ring index 1..RINGS-1
     th_half = _warped_angles(SEGMENTS // 2, math.pi, 0.0, math.radians(45), 1.8)
@@ -187,7 +191,7 @@ def skin_geometry():
         verts[vid(im, j)] = p + (0, 0, gap)
         lower_copy[j] = len(verts)
         verts.append(p - (0, 0, gap))
-    faces, mats = [], []
+    faces = []
     for i in range(1, n_ring):
         for j in range(S):
             a, b, c, d = vid(i, j), vid(i, j + 1), vid(i + 1, j + 1), vid(i + 1, j)
@@ -367,6 +371,8 @@ def _localise_skin_weights(skin, lower):
     W /= W.sum(1, keepdims=True)
     skin.vertex_groups.clear()
     for k, name in enumerate(names):
+        if not W[:, k].any():
+            continue
         vg = skin.vertex_groups.new(name=name)
         for i in np.nonzero(W[:, k])[0]:
             vg.add([int(i)], float(W[i, k]), "REPLACE")
@@ -433,8 +439,8 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
     w_bag = {b: np.zeros(len(bv)) for b in skin_w}
     w_bag["jaw"] = t * t * (3.0 - 2.0 * t)
     w_bag["head"] = 1.0 - w_bag["jaw"]
-    rel = (skin_co - CENTRE - (0.0, -0.085, MOUTH_Z)) / (1.0, 1.3, 1.0)
-    sel = np.nonzero((np.linalg.norm(rel, axis=1) < 0.05) & (np.arange(len(skin_co)) < n_grid))[0]
+    rel = (skin_co - CENTRE - (0.0, -0.085, MOUTH_Z)) / (1.0, 2.0, 1.2)
+    sel = np.nonzero((np.linalg.norm(rel, axis=1) < 0.065) & (np.arange(len(skin_co)) < n_grid))[0]
     remap = {int(i): len(bv) + k for k, i in enumerate(sel)}
     normals = np.array([skin.data.vertices[int(i)].normal for i in sel])
     lv = skin_co[sel] - 0.0035 * normals
