@@ -138,7 +138,7 @@ def head_sdf(p: np.ndarray) -> np.ndarray:
     return -_smin(-d, socket, 0.004)  # carve the eye sockets
 
 
-def _surface_along(origin, dirs, r_max=0.35, step=0.0015):
+def _surface_along(origin, dirs, r_max=0.26, step=0.003):
     """Outermost point where each ray origin + t*dir (t in [0, r_max]) crosses the head surface."""
     ts = np.arange(r_max, 0.0, -step)
     origin = np.broadcast_to(np.asarray(origin, float), dirs.shape)
