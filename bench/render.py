@@ -10,7 +10,7 @@ Per rig: `rigfit register` into a temp dir (subprocess), then two paths, each af
               neutral channels of the controls, which the ZeroMQ path needs to build absolute poses.
   zmq         this process is the broker (ROUTER on a random loopback port); a real `rigfit renderer`
               worker connects, and REQUESTs of --batch poses go out one at a time; latency is send ->
-              images decoded to numpy.
+              images decoded to numpy; its per-render latency is batch latency / poses in the batch.
 Random poses: every facial control's location = neutral + U(search_space.location) and rotation =
 q_neutral * quat(Euler XYZ of U(search_space.rotation_euler_deg) degrees); every registered shape key
 U(range). RSS is the largest psutil RSS sampled during the timed loop. Every wait has a timeout and every
@@ -32,6 +32,9 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+from rigfit_proto import framing
+from rigfit_proto.messages import Heartbeat, RenderRequest, RigRef
+from rigfit_proto.pose import Pose
 
 REPO = Path(__file__).resolve().parents[1]
 RIGS = {"sample": REPO / "var/sample/sample_rig.blend",
@@ -58,9 +61,7 @@ def _euler_xyz_quat(deg):  # Blender 'XYZ': X applied first, so q = qz * qy * qx
     return _qmul(qz, _qmul(qy, qx))
 
 
-def random_pose(rng, reg: dict, neutral: dict):
-    from rigfit_proto.pose import Pose
-
+def random_pose(rng, reg: dict, neutral: dict) -> Pose:
     bones = {}
     for c in reg["facial_controls"]:
         loc0, q0 = neutral[c["name"]]
@@ -107,20 +108,15 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     wall = now() - t0
     rss = max(rss, proc.memory_info().rss)
     scene, bmp = bpy.context.scene, f"/dev/shm/rigfit-bench-{os.getpid()}.bmp"
-    parts: dict[str, list[float]] = {"apply": [], "render": [], "save_render": [], "bmp_parse": []}
+    steps = {"apply": eng.apply, "render": lambda p: bpy.ops.render.render(write_still=False),
+             "save_render": lambda p: bpy.data.images["Render Result"].save_render(bmp, scene=scene),
+             "bmp_parse": lambda p: rp.read_bmp(Path(bmp).read_bytes())}
+    parts: dict[str, list[float]] = {k: [] for k in steps}
     for p in poses[WARMUP + n:]:  # the steps of render_pose (apply + render_rgb), timed one by one
-        t_a = now()
-        eng.apply(p)
-        t_b = now()
-        bpy.ops.render.render(write_still=False)
-        t_c = now()
-        bpy.data.images["Render Result"].save_render(bmp, scene=scene)
-        t_d = now()
-        with open(bmp, "rb") as f:
-            rp.read_bmp(f.read())
-        t_e = now()
-        for k, a, b in zip(parts, (t_a, t_b, t_c, t_d), (t_b, t_c, t_d, t_e)):
-            parts[k].append(b - a)
+        for k, step in steps.items():
+            t = now()
+            step(p)
+            parts[k].append(now() - t)
     for f in (bmp, rp._scratch("bmp")):
         Path(f).unlink(missing_ok=True)
     Path(out).write_text(json.dumps({
@@ -164,36 +160,32 @@ def run_child(cmd, timeout_s: float, log_path: Path) -> None:
 
 # -- ZeroMQ path: this process is the broker ----------------------------------------------------------------
 class Broker:
-    def __init__(self, worker: subprocess.Popen | None = None):
+    def __init__(self):
         import zmq
-        self.zmq = zmq
         self.ctx = zmq.Context()
         self.router = self.ctx.socket(zmq.ROUTER)
         self.router.linger = 0
         self.router.bind("tcp://127.0.0.1:*")
         self.address = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
-        self.worker, self.ident, self.pid = worker, None, None
+        self.worker, self.ident, self.pid = None, None, None
 
     def send(self, header) -> None:
-        from rigfit_proto.framing import encode
-        self.router.send_multipart([self.ident, *encode(header)], copy=False)
+        self.router.send_multipart([self.ident, *framing.encode(header)], copy=False)
 
     def recv(self, want: str, timeout_s: float, request_id: str | None = None):
         """Next message of type `want` (and request_id); heartbeats the worker while waiting."""
-        from rigfit_proto.framing import decode
-        from rigfit_proto.messages import ErrorReply, Heartbeat
         deadline, beat = time.monotonic() + timeout_s, time.monotonic() + 1.0
         while (left := deadline - time.monotonic()) > 0:
             if self.worker is not None and self.worker.poll() is not None and want != "disconnect":
                 raise RuntimeError(f"worker exited with {self.worker.returncode} while we waited for {want}")
             if self.router.poll(int(1000 * min(left, 0.5))):
                 ident, *frames = self.router.recv_multipart(copy=False)
-                header, bufs = decode(frames)
+                header, bufs = framing.decode(frames)
                 if header.type == "ready":
                     if want != "ready":
                         raise RuntimeError("worker reconnected (READY) while a request was in flight")
                     self.ident, self.pid = ident.bytes, header.pid
-                if isinstance(header, ErrorReply) and header.request_id in (request_id, None):
+                if header.type == "error" and header.request_id in (request_id, None):
                     raise RuntimeError(f"worker answered ERROR {header.code}: {header.message}")
                 if header.type == want and getattr(header, "request_id", None) == request_id:
                     return header, bufs
@@ -209,17 +201,15 @@ class Broker:
 
 def zmq_bench(reg_dir: Path, regj: dict, neutral: dict, n: int, batch: int, seed: int, log_path: Path) -> dict:
     import psutil
-    from rigfit_proto.framing import frames_to_images
-    from rigfit_proto.messages import RenderRequest, RigRef
 
     rng = np.random.default_rng(seed)
     rig = RigRef(sha256=regj["rig"]["sha256"], path=str(reg_dir))
     sizes = [min(batch, n - i) for i in range(0, n, batch)]
     batches = [[random_pose(rng, regj, neutral) for _ in range(k)] for k in [batch, batch] + sizes]
-    broker = Broker()
-    with open(log_path, "ab") as log:
-        broker.worker = worker = spawn([RIGFIT, "renderer", "--connect", broker.address], log)
+    broker, worker = Broker(), None
     try:
+        with open(log_path, "ab") as log:
+            broker.worker = worker = spawn([RIGFIT, "renderer", "--connect", broker.address], log)
         broker.recv("ready", 90)
         wproc, rss, lat = psutil.Process(broker.pid), 0, []
         t0 = 0.0
@@ -230,7 +220,7 @@ def zmq_bench(reg_dir: Path, regj: dict, neutral: dict, n: int, batch: int, seed
             rid = uuid.uuid4().hex
             broker.send(RenderRequest(request_id=rid, rig=rig, poses=poses))
             reply, bufs = broker.recv("reply", 120 + 5 * len(poses), rid)
-            images = frames_to_images(reply.images, bufs)
+            images = framing.frames_to_images(reply.images, bufs)
             if i >= 2:
                 lat.append(now() - t)
                 rss = max(rss, wproc.memory_info().rss)
@@ -242,9 +232,10 @@ def zmq_bench(reg_dir: Path, regj: dict, neutral: dict, n: int, batch: int, seed
         except (TimeoutError, subprocess.TimeoutExpired):
             clean = False
     finally:
-        stop(worker)
         broker.close()
-        Path(f"/dev/shm/rigfit-{worker.pid}.bmp").unlink(missing_ok=True)
+        if worker is not None:
+            stop(worker)
+            Path(f"/dev/shm/rigfit-{worker.pid}.bmp").unlink(missing_ok=True)
     per_render = [t / k for t, k in zip(lat, sizes)]
     return {"renders_per_s": n / wall, "p50_ms": pct(per_render, 50), "p95_ms": pct(per_render, 95),
             "batch_p50_ms": pct(lat, 50), "batch_p95_ms": pct(lat, 95), "rss_mib": rss / 2**20,
@@ -266,8 +257,8 @@ def bench_rig(name: str, args, tmp: Path) -> list[dict]:
     zq = zmq_bench(reg_dir, regj, ip.pop("neutral"), args.n, args.batch, seed + 1, log)
     common = {"rig": name, "n": args.n, "controls": len(regj["facial_controls"]), "vertices": ip["vertices"],
               "bones": ip["bones"], "shape_keys": len(regj["shape_keys"]), "resolution": RESOLUTION,
-              "register_s": round(register_s, 2), "seed": seed, "cpus": os.cpu_count(),
-              "host": platform.node(), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+              "register_s": round(register_s, 2), "seed": seed, "cpus": os.cpu_count(), "host": platform.node(),
+              "loadavg_1m": round(os.getloadavg()[0], 2), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     zq["overhead_ms_per_render"] = zq["p50_ms"] - ip["p50_ms"]
     return [{**common, "path": "in-process", **ip}, {**common, "path": "zmq", "batch": args.batch, **zq}]
 
@@ -277,9 +268,9 @@ def fmt(row: dict) -> str:
     if row["path"] == "in-process":
         b = row["breakdown_p50_ms"]
         notes = (f"apply {b['apply']:.1f} + render {b['render']:.1f} + save_render {b['save_render']:.1f}"
-                 f" + BMP {b['bmp_parse']:.1f} ms; load {row['load_s']:.1f} s")
+                 f" + BMP {b['bmp_parse']:.1f} ms; load {row['load_s']:.2f} s")
     else:
-        notes = (f"batch {row['batch']}; +{row['overhead_ms_per_render']:.1f} ms/render vs in-process; "
+        notes = (f"batch {row['batch']}; {row['overhead_ms_per_render']:+.1f} ms/render vs in-process p50; "
                  f"{'clean stop' if row['clean_stop'] else 'UNCLEAN STOP'}")
     return (f"| {row['rig']} | {row['path']} | {f('renders_per_s')} | {f('p50_ms')} | {f('p95_ms')} | "
             f"{f('batch_p50_ms')} | {f('batch_p95_ms')} | {f('rss_mib', '.0f')} | {row['controls']} | "
@@ -306,8 +297,8 @@ def main(argv=None) -> int:
         ap.error("need --n >= 1 and 1 <= --batch <= 256")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the finally blocks below
     rows, failed = [], []
-    try:
-        with tempfile.TemporaryDirectory(prefix="rigfit-bench-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="rigfit-bench-") as tmp:
+        try:
             for name in rigs:
                 print(f"[bench] {name}: register, in-process, zmq (n={args.n}, batch={args.batch}) ...",
                       file=sys.stderr, flush=True)
@@ -321,21 +312,22 @@ def main(argv=None) -> int:
                 if args.out:
                     with open(args.out, "a", encoding="utf-8") as f:
                         f.writelines(json.dumps(r) + "\n" for r in new)
-    finally:
-        for p in CHILDREN:
-            stop(p, 5)
+        finally:  # before the temp dir goes: children may still write logs there
+            for p in CHILDREN:
+                stop(p, 5)
     print(f"\nrender benchmark: {RESOLUTION}x{RESOLUTION}, n={args.n} fresh random poses per rig and path, "
-          f"{os.cpu_count()} CPUs, {platform.node()}\n")
+          f"{os.cpu_count()} CPUs, {platform.node()}, load average now {os.getloadavg()[0]:.2f} "
+          f"(other processes inflate the times)\n")
     print("| rig | path | renders/s | p50 ms/render | p95 ms/render | p50 ms/batch | p95 ms/batch | RSS MiB | "
           "controls | vertices | notes |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in rows:
         print(fmt(r))
+    print()
     for r in rows:
         if r["rig"] == "sample":
-            print(f"\ntarget >= {TARGET:.0f} renders/s per worker on the sample rig, {r['path']}: "
-                  f"{r['renders_per_s']:.1f}/s -> {'MET' if r['renders_per_s'] >= TARGET else 'NOT MET'}", end="")
-    print()
+            print(f"target >= {TARGET:.0f} renders/s per worker on the sample rig, {r['path']}: "
+                  f"{r['renders_per_s']:.1f}/s -> {'MET' if r['renders_per_s'] >= TARGET else 'NOT MET'}")
     if failed:
         print(f"FAILED rigs: {', '.join(failed)}")
     return 1 if failed else 0

@@ -20,8 +20,8 @@ Contract of the file written by `build_sample_rig(out_path)`:
   (fully at about +30 degrees); ``lid.B.*`` closes with a negative rotation (about -25 degrees).
   Eye and lid bones have their heads at the eyeball centre.
 * Weights: the skin is weighted by bone heat (ARMATURE_AUTO) with ``root``, eye and lid bones excluded;
-  then weight leaking across the slit is cut (upper lip never follows ``jaw``/``lip.B``, lower lip never
-  ``lip.T``), each facial bone is confined to a radius around itself (the removed weight goes to its
+  then weight leaking across the slit is cut (around the mouth the upper side gets no ``jaw``/``lip.B``
+  weight, the lower side no ``lip.T``), each facial bone is confined to a radius around itself (the removed weight goes to its
   parent) and the result is normalised. Brows and the cavity lining copy the weights of the nearest /
   underlying skin vertex; eyeballs and lids are rigid (100 % to their bone); the cavity bag is split
   explicitly between ``head`` (upper part) and ``jaw`` (lower part).
@@ -237,7 +237,7 @@ def brow_geometry(sx):
     """Brow strip (verts world, faces) laid 0.8 mm in front of the skin on side sx (+1 left, -1 right)."""
     u = np.linspace(0.0, 1.0, 21)[:, None]
     x = 0.009 + 0.043 * u
-    z = 0.047 + 0.007 * np.sin(np.pi * np.minimum(1.25 * u, 1.0)) - 0.004 * u * u
+    z = 0.047 + 0.018 * u * (0.9 - u)  # arch peaking a little inside the middle
     h = 0.0042 - 0.0022 * u
     pts = np.stack(np.broadcast_arrays(sx * x, 0.0, z + h * np.array([[-1.0, 0.0, 1.0]])), -1).reshape(-1, 3)
     dirs = np.broadcast_to((0.0, -1.0, 0.0), pts.shape)
@@ -265,10 +265,12 @@ def sphere_geometry(centre, radius, polar_deg, segments):
 
 
 def shell_geometry(centre, radius, pitch0, pitch1, yaw, n_pitch=10, n_yaw=16):
-    """Spherical patch around `centre`: pitch (deg, + up, 0 = forward -Y) x yaw (deg, +-yaw)."""
+    """Lune-shaped spherical patch around `centre`: the forward (-Y) half circle through +-X, within
+    +-yaw deg of it, turned about the X axis by pitch0..pitch1 deg (+ = up). Its rim (pitch0 row) is a
+    circle about X, so turning the patch about X moves the whole rim evenly, corners included."""
     al = np.radians(np.linspace(pitch0, pitch1, n_pitch + 1))[:, None]
     be = np.radians(np.linspace(-yaw, yaw, n_yaw + 1))[None, :]
-    d = np.stack(np.broadcast_arrays(np.sin(be) * np.cos(al), -np.cos(be) * np.cos(al), np.sin(al)), -1)
+    d = np.stack(np.broadcast_arrays(np.sin(be), -np.cos(be) * np.cos(al), np.cos(be) * np.sin(al)), -1)
     verts = d.reshape(-1, 3) * radius + centre
     W = n_yaw + 1
     faces = [(i * W + j, i * W + j + 1, (i + 1) * W + j + 1, (i + 1) * W + j)
@@ -424,7 +426,7 @@ def build_sample_rig(out_path: str | pathlib.Path) -> None:
         eye = _mesh_object(bpy, f"Eye.{side}", ev, ef, emats, materials)
         _attach(arm, eye, {f"eye.{side}": np.ones(len(ev))})
         for lid, (p0, p1, r) in (("T", (20.0, 105.0, EYE_R * 1.10)), ("B", (-105.0, -28.0, EYE_R * 1.07))):
-            lv, lf = shell_geometry(c, r, p0, p1, 80.0)
+            lv, lf = shell_geometry(c, r, p0, p1, 86.0)
             edge = range(16) if lid == "T" else range(len(lf) - 16, len(lf))  # dark lash line at the rim
             lmats = ["brows" if f in edge else "skin" for f in range(len(lf))]
             obj = _mesh_object(bpy, f"Lid.{lid}.{side}", lv, lf, lmats, materials)

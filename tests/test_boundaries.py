@@ -1,0 +1,71 @@
+"""Package boundaries: only the render worker's Blender modules import bpy.
+
+Each check imports modules in a FRESH interpreter (bpy is process-global: once any test imports it,
+this process can no longer tell) and reports whether 'bpy' ended up in sys.modules.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO, subprocess_env
+
+PROBE = r"""
+import importlib, json, sys
+mods = sys.argv[1:]
+for m in mods:
+    importlib.import_module(m)
+extra = {}
+if "rigfit_api.cli" in mods:  # building the parser and failing a planned verb must not pull bpy in either
+    from rigfit_api import cli
+    cli.build_parser()
+    import contextlib, io
+    with contextlib.redirect_stderr(io.StringIO()):
+        extra["fit_rc"] = cli.main(["fit", "x"])
+print("PROBE " + json.dumps({"bpy": "bpy" in sys.modules, **extra,
+                             "renderer_mods": sorted(k for k in sys.modules if k.startswith("rigfit_renderer"))}))
+"""
+
+
+def probe(*modules: str) -> dict:
+    proc = subprocess.run([sys.executable, "-c", PROBE, *modules], cwd=REPO, env=subprocess_env(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"import of {modules} failed:\n{proc.stderr[-3000:]}"
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("PROBE "))
+    return json.loads(line[len("PROBE "):])
+
+
+def test_proto_trainer_api_do_not_import_bpy():
+    got = probe("rigfit_proto", "rigfit_proto.pose", "rigfit_proto.registration", "rigfit_proto.messages",
+                "rigfit_proto.protocol", "rigfit_proto.framing", "rigfit_proto.errors",
+                "rigfit_trainer", "rigfit_api", "rigfit_api.cli")
+    assert got["bpy"] is False
+    assert got["fit_rc"] != 0
+    assert got["renderer_mods"] == [], "rigfit_api.cli imported renderer modules before a verb needed them"
+
+
+@pytest.mark.parametrize("module", ["rigfit_api", "rigfit_api.cli", "rigfit_trainer", "rigfit_proto"])
+def test_each_light_package_alone(module):
+    assert probe(module)["bpy"] is False
+
+
+PURE_RENDERER = ["rigfit_renderer", "rigfit_renderer.naming", "rigfit_renderer.search_space",
+                 "rigfit_renderer.geometry", "rigfit_renderer.errors", "rigfit_renderer.worker"]
+
+
+def test_renderer_pure_parts_do_not_import_bpy():
+    assert probe(*PURE_RENDERER)["bpy"] is False
+
+
+@pytest.mark.parametrize("module", PURE_RENDERER)
+def test_each_pure_renderer_module_alone(module):
+    assert probe(module)["bpy"] is False
+
+
+def test_renderer_engine_imports_bpy():
+    """The positive control: the probe does see bpy when a module really imports it."""
+    assert probe("rigfit_renderer.engine")["bpy"] is True
