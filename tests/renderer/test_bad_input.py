@@ -501,3 +501,21 @@ def test_zipped_gltf_separate(kaiju_exports, kaiju_reg, tmp_path):
     summary = json.loads(assert_ok(rigfit("register", rig, "--out", out, cwd=tmp_path)).stdout)
     assert summary["head_bone"] == "Head"
     assert set(controls_of(out)) == set(controls_of(kaiju_reg))
+
+
+def test_many_small_bombs_refused(tmp_path):
+    """2,000 entries of 64 KiB zeros each stay under the per-entry check but add up: refused as a whole."""
+    import zipfile as _zf
+
+    z = tmp_path / "many.zip"
+    with _zf.ZipFile(z, "w", compression=_zf.ZIP_DEFLATED, compresslevel=9) as zf:
+        zf.writestr("rig.glb", b"glTF" + b"\0" * 60)
+        block = b"\0" * (64 << 10)
+        for i in range(1100):
+            zf.writestr(f"pad/{i}.bin", block)
+    out = tmp_path / "out"
+    proc = subprocess.run([str(Path(sys.executable).parent / "rigfit"), "register", str(z), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert proc.stderr.strip().startswith("rigfit: error:") and "zip bomb" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1

@@ -76,6 +76,10 @@ def safe_extract(zip_path: Path, dest: Path) -> Path:
             if info.compress_size and info.file_size / info.compress_size > MAX_ZIP_RATIO and info.file_size > 1 << 20:
                 raise RigImportError(f"{zip_path.name}: entry {name!r} expands {info.file_size // info.compress_size}x "
                                      "(a zip bomb?): refused")
+        packed = sum(i.compress_size for i in infos)
+        if total > 64 << 20 and total > MAX_ZIP_RATIO * max(packed, 1):  # many small bombs add up too
+            raise RigImportError(f"{zip_path.name} expands {total // max(packed, 1)}x to {total >> 20} MiB "
+                                 "(a zip bomb?): refused")
         if total > MAX_ZIP_UNCOMPRESSED:
             raise RigImportError(f"{zip_path.name} expands to {total >> 20} MiB (limit {MAX_ZIP_UNCOMPRESSED >> 20} MiB)")
         rigs = [i.filename for i in infos if not i.is_dir() and Path(i.filename).suffix.lower() in RIG_EXTENSIONS
