@@ -14,7 +14,7 @@ fi
 [ -n "$PY" ] || { echo "rigfit needs Python 3.11 (bpy 5.0 is built for it): install python3.11 or set PYTHON=" >&2; exit 1; }
 
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-stamp_want=$(cat constraints.txt proto/pyproject.toml services/*/pyproject.toml scripts/install.sh | sha256sum | cut -c1-16)
+stamp_want=$( (echo "$ROOT"; cat constraints.txt proto/pyproject.toml services/*/pyproject.toml scripts/install.sh) | sha256sum | cut -c1-16)
 stamp_have=$(cat .venv/.rigfit-stamp 2>/dev/null || true)
 if [ "$stamp_want" != "$stamp_have" ]; then
   echo "[install] pip install (constraints.txt)"
