@@ -1,5 +1,5 @@
 """Bad input through the real `rigfit` CLI: every refusal is ONE clean line, nothing leaks out of --out,
-Python embedded in a user's .blend never runs, and the other rig formats (.fbx, .zip, zipped .gltf) work.
+Python embedded in a user's .blend never runs, (the other formats: test_import_formats.py).
 
 Each case runs `.venv/bin/rigfit` in a subprocess inside its own case folder:
 
@@ -28,101 +28,10 @@ import pytest
 
 from conftest import FIXTURES, REPO, run_python, subprocess_env
 
-RIGFIT = Path(sys.executable).parent / "rigfit"
-KAIJU = REPO.parent / "shared" / "rigs" / "kaiju" / "kaiju-base.glb"
-TIMEOUT_S = 180
-PREFIX = "rigfit: error: "
-
-needs_kaiju = pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there")
-
-
-# -- helpers --------------------------------------------------------------------------------------
-def _env(tmpdir: Path | None = None, **extra: str) -> dict:
-    env = {k: v for k, v in subprocess_env().items() if not k.startswith("RIGFIT_")}
-    if tmpdir is not None:
-        env["TMPDIR"] = str(tmpdir)
-    env.update(extra)
-    return env
-
-
-def rigfit(*args, cwd: Path | None = None, tmpdir: Path | None = None, timeout: float = TIMEOUT_S,
-           **env) -> subprocess.CompletedProcess:
-    cmd = [str(RIGFIT), *map(str, args)]
-    try:
-        return subprocess.run(cmd, cwd=cwd or REPO, env=_env(tmpdir, **env), capture_output=True, text=True,
-                              timeout=timeout)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"timed out after {timeout} s: {cmd}")
-
-
-def assert_clean_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
-    """Non-zero exit, exactly one non-empty stderr line `rigfit: error: ...` naming every needle."""
-    ctx = f"{proc.args}\n--- stdout ---\n{proc.stdout[-2000:]}\n--- stderr ---\n{proc.stderr[-3000:]}"
-    assert proc.returncode != 0, f"expected a failure: {ctx}"
-    assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout, ctx
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, f"expected exactly one stderr line, got {len(lines)}: {ctx}"
-    line = lines[0]
-    assert line.startswith(PREFIX) and line[len(PREFIX):].strip(), ctx
-    for needle in needles:
-        assert needle.lower() in line.lower(), f"{needle!r} not named in {line!r}"
-    return line
-
-
-def assert_ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
-    ctx = f"{proc.args}\n--- stdout ---\n{proc.stdout[-2000:]}\n--- stderr ---\n{proc.stderr[-3000:]}"
-    assert proc.returncode == 0, ctx
-    assert "Traceback" not in proc.stderr, ctx
-    return proc
-
-
-def snapshot(root: Path) -> dict:
-    return {p.relative_to(root).as_posix(): (p.is_dir(), p.stat().st_size, p.stat().st_mtime_ns)
-            for p in root.rglob("*")}
-
-
-class Case:
-    """One isolated run folder (see the module docstring)."""
-
-    def __init__(self, root: Path):
-        self.root = root
-        self.inp, self.out, self.tmp, self.cwd = (root / n for n in ("in", "out", "tmp", "cwd"))
-        for d in (self.inp, self.tmp, self.cwd):
-            d.mkdir(parents=True, exist_ok=True)
-
-    def add(self, src: Path | None = None, name: str | None = None, data: bytes | None = None) -> Path:
-        dst = self.inp / (name or src.name)
-        dst.write_bytes(src.read_bytes() if data is None else data)
-        return dst
-
-    def run(self, *args) -> subprocess.CompletedProcess:
-        before = snapshot(self.root)
-        proc = rigfit(*args, cwd=self.cwd, tmpdir=self.tmp)
-        after = snapshot(self.root)
-        changed = sorted(k for k in set(before) | set(after) if before.get(k) != after.get(k)
-                         and not (k == "out" or k.startswith("out/")))
-        # the case folder itself and `in` may change mtime only if something was created in them,
-        # which then shows up as a changed child anyway; directories' own mtimes are not compared
-        changed = [k for k in changed if not (k in before and k in after and before[k][0] and after[k][0])]
-        assert not changed, f"written outside --out: {changed}\n{proc.stderr[-2000:]}"
-        assert not any(self.tmp.iterdir()), f"left behind in TMPDIR: {sorted(self.tmp.rglob('*'))}"
-        assert not any(self.cwd.iterdir()), f"written into the working directory: {sorted(self.cwd.rglob('*'))}"
-        return proc
-
-
-def minimal_png() -> bytes:
-    """A valid 8x8 gray PNG."""
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
-
-    rows = b"".join(b"\x00" + bytes(range(0, 256, 32)) for _ in range(8))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 8, 8, 8, 0, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
-
-
-def controls_of(folder: Path) -> list[str]:
-    return [c["name"] for c in json.loads((folder / "registration.json").read_text())["facial_controls"]]
-
+from cli_cases import (  # noqa: F401  (kaiju_reg is a fixture)
+    RIGFIT, KAIJU, TIMEOUT_S, PREFIX, needs_kaiju, _env, rigfit, assert_clean_error, assert_ok, snapshot, Case, minimal_png,
+    controls_of, kaiju_reg, _zip,
+)
 
 # -- module fixtures ------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
@@ -134,40 +43,6 @@ def bad_inputs(tmp_path_factory) -> dict[str, Path]:
     assert {"truncated.glb", "text_as_glb.glb", "mesh_no_armature.glb", "unknown_ext.xyz", "empty.fbx",
             "zip_slip.zip", "two_rigs.zip", "valid_rig.glb"} <= set(files), sorted(files)
     return files
-
-
-@pytest.fixture(scope="module")
-def kaiju_reg(tmp_path_factory) -> Path:
-    """The kaiju rig registered once for this module (read-only)."""
-    if not KAIJU.is_file():
-        pytest.skip(f"shared rig {KAIJU} is not there")
-    out = tmp_path_factory.mktemp("kaiju") / "reg"
-    assert_ok(rigfit("register", KAIJU, "--out", out))
-    assert (out / "registration.json").is_file() and (out / "scene.blend").is_file()
-    return out
-
-
-@pytest.fixture(scope="module")
-def kaiju_exports(tmp_path_factory) -> dict[str, Path]:
-    """kaiju exported by bpy (in a subprocess) as .fbx and as GLTF_SEPARATE (.gltf + .bin + textures)."""
-    if not KAIJU.is_file():
-        pytest.skip(f"shared rig {KAIJU} is not there")
-    folder = tmp_path_factory.mktemp("kaiju_exports")
-    (folder / "fbx").mkdir()
-    (folder / "gltf").mkdir()
-    script = (
-        "import sys, bpy\n"
-        "src, fbx, gltf = sys.argv[1:4]\n"
-        "bpy.ops.wm.read_factory_settings(use_empty=True)\n"
-        "bpy.ops.import_scene.gltf(filepath=src)\n"
-        "bpy.ops.export_scene.fbx(filepath=fbx, add_leaf_bones=False)\n"
-        "bpy.ops.export_scene.gltf(filepath=gltf, export_format='GLTF_SEPARATE', export_animations=False)\n"
-    )
-    fbx, gltf = folder / "fbx" / "kaiju.fbx", folder / "gltf" / "kaiju.gltf"
-    run_python(["-c", script, KAIJU, fbx, gltf], timeout=TIMEOUT_S)
-    assert fbx.is_file() and fbx.stat().st_size > 1000
-    assert gltf.is_file() and (folder / "gltf" / "kaiju.bin").is_file()
-    return {"fbx": fbx, "gltf_dir": folder / "gltf"}
 
 
 # -- bad rig files --------------------------------------------------------------------------------
@@ -200,13 +75,6 @@ def test_bad_fixture_file(name, bad_inputs, tmp_path):
 
 def _payload(bad_inputs) -> bytes:
     return bad_inputs["valid_rig.glb"].read_bytes()
-
-
-def _zip(path: Path, entries: list[tuple[zipfile.ZipInfo | str, bytes]], compression=zipfile.ZIP_DEFLATED) -> Path:
-    with zipfile.ZipFile(path, "w", compression=compression) as zf:
-        for info, data in entries:
-            zf.writestr(info, data)
-    return path
 
 
 def test_zip_slip_variants(bad_inputs, tmp_path):
@@ -466,41 +334,6 @@ def test_unknown_armature_lists_the_armatures(tmp_path):
 def test_bad_regex(tmp_path):
     case = Case(tmp_path)
     assert_clean_error(case.run("register", KAIJU, "--out", case.out, "--include", "(unclosed"), "--include")
-
-
-# -- other formats ----------------------------------------------------------------------------------
-@needs_kaiju
-def test_fbx_rig(kaiju_exports, kaiju_reg, tmp_path):
-    out = tmp_path / "reg"
-    proc = assert_ok(rigfit("register", kaiju_exports["fbx"], "--out", out, cwd=tmp_path))
-    summary = json.loads(proc.stdout)
-    assert summary["head_bone"] == "Head"
-    reg = json.loads((out / "registration.json").read_text())
-    assert reg["head_bone"] == "Head" and reg["rig"]["file"] == "kaiju.fbx"
-    assert set(controls_of(out)) == set(controls_of(kaiju_reg))
-
-
-@needs_kaiju
-def test_zip_with_glb_and_texture(kaiju_reg, tmp_path):
-    rig = _zip(tmp_path / "kaiju.zip", [("kaiju/kaiju-base.glb", KAIJU.read_bytes()),
-                                        ("kaiju/textures/dummy.png", minimal_png())])
-    out = tmp_path / "reg"
-    summary = json.loads(assert_ok(rigfit("register", rig, "--out", out, cwd=tmp_path)).stdout)
-    assert summary["head_bone"] == "Head"
-    assert controls_of(out) == controls_of(kaiju_reg)
-    assert summary["facial_controls"] == controls_of(kaiju_reg)
-
-
-@needs_kaiju
-def test_zipped_gltf_separate(kaiju_exports, kaiju_reg, tmp_path):
-    folder = kaiju_exports["gltf_dir"]
-    files = sorted(p for p in folder.iterdir() if p.is_file())
-    assert {".gltf", ".bin"} <= {p.suffix for p in files}
-    rig = _zip(tmp_path / "kaiju_gltf.zip", [(p.name, p.read_bytes()) for p in files])
-    out = tmp_path / "reg"
-    summary = json.loads(assert_ok(rigfit("register", rig, "--out", out, cwd=tmp_path)).stdout)
-    assert summary["head_bone"] == "Head"
-    assert set(controls_of(out)) == set(controls_of(kaiju_reg))
 
 
 def test_many_small_bombs_refused(tmp_path):

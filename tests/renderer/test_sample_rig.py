@@ -9,15 +9,13 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import pathlib
 import subprocess
 import sys
 
 import pytest
 
-REPO = pathlib.Path(__file__).resolve().parents[2]
-SOURCE_DIRS = [REPO / "services" / "renderer", REPO / "proto"]
+from conftest import subprocess_env
 FACIAL = [
     "jaw", "lip.T", "lip.B", "lip_corner.L", "lip_corner.R", "cheek.L", "cheek.R",
     "brow_inner.L", "brow_inner.R", "brow_outer.L", "brow_outer.R",
@@ -72,19 +70,10 @@ def result(value):
 '''
 
 
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    parts = [str(p) for p in SOURCE_DIRS]
-    if env.get("PYTHONPATH"):
-        parts.append(env["PYTHONPATH"])
-    env["PYTHONPATH"] = os.pathsep.join(parts)
-    return env
-
-
 def build(out: pathlib.Path) -> pathlib.Path:
     proc = subprocess.run(
         [sys.executable, "-m", "rigfit_renderer.sample_rig", "--out", str(out)],
-        env=_env(), capture_output=True, text=True, timeout=300,
+        env=subprocess_env(), capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert out.is_file()
@@ -95,7 +84,7 @@ def run_bpy(body: str, *args: str):
     """Run PRELUDE + body in a fresh Python with bpy; return the value it passed to result()."""
     proc = subprocess.run(
         [sys.executable, "-c", PRELUDE + body, *args],
-        env=_env(), capture_output=True, text=True, timeout=300,
+        env=subprocess_env(), capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
