@@ -8,7 +8,6 @@ unless `verbose`, so a user sees rigfit's output only.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import sys
@@ -80,8 +79,6 @@ def load_pose(path: str) -> Pose:
         return Pose.from_json_file(path)
     except OSError as e:
         raise RigfitRendererError(f"cannot read pose file {path}: {e.strerror or e}") from None
-    except json.JSONDecodeError as e:
-        raise RigfitRendererError(f"{path} is not JSON: {e}") from None
     except Exception as e:  # pydantic.ValidationError
         summary = validation_summary(e) if hasattr(e, "errors") else str(e)
         raise RigfitRendererError(f"{path} is not a valid pose: {summary}") from None
