@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from .messages import MODELS, Header, ImageMeta, RenderReply
+from .messages import MODELS, Header, ImageMeta, RenderReply, RigChunk, RigPut
 from .pose import validation_summary
 from .protocol import BAD_REQUEST, MESSAGE_TYPES, PROTOCOL, VERSION_MISMATCH
 
@@ -58,16 +58,24 @@ def _as_buffer(b: Any) -> memoryview:
     return view.cast("B") if (view.ndim != 1 or view.format != "B") else view
 
 
+def _expected_sizes(header: BaseModel) -> list[tuple[int, str]]:
+    """(bytes, what) for each buffer the header says follows it."""
+    if isinstance(header, RenderReply):
+        return [(m.nbytes, f"images[{i}] {list(m.shape)} {m.dtype}") for i, m in enumerate(header.images)]
+    if isinstance(header, (RigChunk, RigPut)):
+        return [(header.size, f"{header.type} size")]
+    return []
+
+
 def _check_buffers(header: BaseModel, buffers: Sequence[memoryview]) -> None:
     request_id = getattr(header, "request_id", None)
-    metas = header.images if isinstance(header, RenderReply) else []
-    if len(buffers) != len(metas):
-        raise ProtocolError(f"{header.type} header describes {len(metas)} buffer(s) but the message "
+    expected = _expected_sizes(header)
+    if len(buffers) != len(expected):
+        raise ProtocolError(f"{header.type} header describes {len(expected)} buffer(s) but the message "
                             f"carries {len(buffers)}", request_id)
-    for i, (meta, buf) in enumerate(zip(metas, buffers)):
-        if buf.nbytes != meta.nbytes:
-            raise ProtocolError(f"buffer {i} has {buf.nbytes} bytes but images[{i}] "
-                                f"{list(meta.shape)} {meta.dtype} needs {meta.nbytes}", request_id)
+    for i, ((size, what), buf) in enumerate(zip(expected, buffers)):
+        if buf.nbytes != size:
+            raise ProtocolError(f"buffer {i} has {buf.nbytes} bytes but {what} needs {size}", request_id)
 
 
 def encode(header: BaseModel, buffers: Sequence[BufferLike] = ()) -> list[bytes | memoryview]:
@@ -115,6 +123,33 @@ def decode(frames: Sequence[Any]) -> tuple[Header, list[memoryview]]:
     buffers = views[1:]
     _check_buffers(header, buffers)
     return header, buffers
+
+
+def peek(frames: Sequence[Any]) -> dict:
+    """The raw header dict of [header_json, *buffers] after the version and type checks only.
+
+    For relays (the broker) that route on a few fields and forward the frames unchanged: no model is
+    built and no buffer is checked. Raises ProtocolVersionError / ProtocolError like decode().
+    """
+    if not frames:
+        raise ProtocolError("empty message: expected a JSON header frame")
+    first = frames[0]
+    data = first.bytes if hasattr(first, "bytes") else bytes(first)
+    try:
+        raw = json.loads(data)
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ProtocolError(f"header is not UTF-8 JSON: {exc}") from None
+    if not isinstance(raw, dict):
+        raise ProtocolError(f"header must be a JSON object, got {type(raw).__name__}")
+    request_id = raw.get("request_id") if isinstance(raw.get("request_id"), str) else None
+    if raw.get("v") != PROTOCOL:
+        if "v" not in raw:
+            raise ProtocolError(f"header has no protocol version 'v' (this side speaks {PROTOCOL})", request_id)
+        raise ProtocolVersionError(str(raw["v"]), request_id)
+    if raw.get("type") not in MESSAGE_TYPES:
+        raise ProtocolError(f"unknown message type {raw.get('type')!r}: expected one of {', '.join(MESSAGE_TYPES)}",
+                            request_id)
+    return raw
 
 
 def images_to_frames(images: Sequence[np.ndarray]) -> tuple[list[ImageMeta], list[memoryview]]:

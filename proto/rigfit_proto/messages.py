@@ -13,7 +13,8 @@ from typing import Annotated, Literal, Union
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter
 
 from .pose import Pose
-from .protocol import DISCONNECT, ERROR, HEARTBEAT, MAX_POSES, PROTOCOL, READY, REPLY, REQUEST
+from .protocol import (CHUNK_SIZE, DISCONNECT, ERROR, HEARTBEAT, MAX_POSES, PROTOCOL, READY, REPLY, REQUEST,
+                       RIG_ACK, RIG_CHUNK, RIG_FETCH, RIG_PUT, STATUS)
 
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -24,7 +25,7 @@ def _sha256(value: str) -> str:
     return value
 
 
-Sha256 = Annotated[str, AfterValidator(_sha256)]  # lower-case hex sha256 of a rig file
+Sha256 = Annotated[str, AfterValidator(_sha256)]  # lower-case hex sha256 (of a rig bundle)
 Id = Annotated[str, Field(min_length=1)]
 
 
@@ -35,7 +36,8 @@ class _Header(BaseModel):
 
 
 class RigRef(BaseModel):
-    """Which rig to render: its sha256, and where to load it from if the worker does not hold it."""
+    """Which rig to render: its bundle's sha256, and a registration folder to load it from if the worker
+    does not hold it and can read that path (a shared disk); otherwise the worker fetches it from the broker."""
 
     model_config = ConfigDict(extra="ignore", frozen=True)
 
@@ -62,7 +64,8 @@ class Ready(_Header):
 
     type: Literal[READY] = READY
     worker_id: Id
-    rigs: list[Sha256] = Field(default_factory=list)
+    rigs: list[Sha256] = Field(default_factory=list)  # bundles in the worker's cache
+    current: Sha256 | None = None  # the rig loaded now (switching to it costs nothing)
     pid: Annotated[int, Field(ge=0)]
 
 
@@ -97,6 +100,7 @@ class ErrorReply(_Header):
     request_id: Id | None = None
     code: Id  # one of protocol.ERROR_CODES
     message: str
+    retry_after_s: float | None = None  # with BUSY: when to try again
 
 
 class Disconnect(_Header):
@@ -106,7 +110,62 @@ class Disconnect(_Header):
     reason: str = ""
 
 
-Header = Union[Ready, Heartbeat, RenderRequest, RenderReply, ErrorReply, Disconnect]
+Offset = Annotated[int, Field(ge=0)]
+Size = Annotated[int, Field(ge=0, le=CHUNK_SIZE)]
+
+
+class RigFetch(_Header):
+    """worker -> broker: send me bytes [offset, offset + size) of bundle `rig`."""
+
+    type: Literal[RIG_FETCH] = RIG_FETCH
+    rig: Sha256
+    offset: Offset = 0
+    size: Annotated[int, Field(gt=0, le=CHUNK_SIZE)] = CHUNK_SIZE
+
+
+class RigChunk(_Header):
+    """broker -> worker: bytes [offset, offset + size) of bundle `rig` (total bytes) in one buffer."""
+
+    type: Literal[RIG_CHUNK] = RIG_CHUNK
+    rig: Sha256
+    offset: Offset
+    size: Size
+    total: Offset
+
+
+class RigPut(_Header):
+    """client -> broker: bytes [offset, offset + size) of bundle `rig` (total bytes) in one buffer. A put
+    with size 0 at offset 0 asks whether the broker already holds the bundle."""
+
+    type: Literal[RIG_PUT] = RIG_PUT
+    rig: Sha256
+    offset: Offset
+    size: Size
+    total: Offset
+
+
+class RigAck(_Header):
+    """broker -> client: `received` bytes of `rig` are held; complete: the whole bundle is held and verified."""
+
+    type: Literal[RIG_ACK] = RIG_ACK
+    rig: Sha256
+    received: Offset
+    complete: bool
+
+
+class Status(_Header):
+    """client -> broker (no fields), broker -> client (filled in): the pool's state."""
+
+    type: Literal[STATUS] = STATUS
+    workers: int = 0
+    idle: int = 0
+    queued: int = 0
+    inflight: int = 0
+    rigs: list[Sha256] = Field(default_factory=list)
+
+
+Header = Union[Ready, Heartbeat, RenderRequest, RenderReply, ErrorReply, Disconnect, RigFetch, RigChunk, RigPut,
+               RigAck, Status]
 Message = Annotated[Header, Field(discriminator="type")]
 MESSAGE_ADAPTER: TypeAdapter[Header] = TypeAdapter(Message)
 MODELS: dict[str, type[_Header]] = {m.model_fields["type"].default: m for m in Header.__args__}

@@ -6,8 +6,9 @@ import pytest
 from rigfit_proto import protocol as P
 from rigfit_proto.framing import (ProtocolError, ProtocolVersionError, decode, encode, frames_to_images,
                                   images_to_frames)
+from rigfit_proto.framing import peek
 from rigfit_proto.messages import (Disconnect, ErrorReply, Heartbeat, ImageMeta, MESSAGE_ADAPTER, Ready,
-                                   RenderReply, RenderRequest, RigRef)
+                                   RenderReply, RenderRequest, RigAck, RigChunk, RigFetch, RigPut, RigRef, Status)
 from rigfit_proto.pose import BoneChannels, Pose
 
 SHA = "ab" * 32
@@ -38,6 +39,10 @@ MESSAGES = [
     ErrorReply(request_id="r1", code=P.UNKNOWN_BONE, message="no bone 'Chinn'"),
     ErrorReply(code=P.BAD_REQUEST, message="garbage"),
     Disconnect(reason="broker stopping"),
+    ErrorReply(request_id="r2", code=P.BUSY, message="queue full", retry_after_s=0.25),
+    RigFetch(rig=SHA, offset=0),
+    RigAck(rig=SHA, received=10, complete=False),
+    Status(workers=2, idle=1, queued=0, inflight=1, rigs=[SHA]),
 ]
 
 
@@ -51,7 +56,7 @@ def test_round_trip_without_buffers(message):
 
 
 def test_every_message_type_is_covered():
-    assert {m.type for m in MESSAGES} | {P.REPLY} == set(P.MESSAGE_TYPES)
+    assert {m.type for m in MESSAGES} | {P.REPLY, P.RIG_CHUNK, P.RIG_PUT} == set(P.MESSAGE_TYPES)
     assert type(MESSAGE_ADAPTER.validate_json(encode(MESSAGES[0])[0])) is Ready
 
 
@@ -206,3 +211,26 @@ def test_frames_to_images_checks_sizes():
 def test_headers_tolerate_added_optional_fields():
     header, _ = decode(_raw({"v": P.PROTOCOL, "type": P.HEARTBEAT, "worker_id": "w", "load": 0.5}))
     assert header == Heartbeat(worker_id="w")
+
+
+@pytest.mark.parametrize("model", [RigChunk, RigPut])
+def test_rig_chunks_carry_exactly_their_bytes(model):
+    data = bytes(range(200)) * 5
+    frames = encode(model(rig=SHA, offset=1000, size=len(data), total=5000), [data])
+    header, buffers = decode(frames)
+    assert header.offset == 1000 and bytes(buffers[0]) == data
+    with pytest.raises(ProtocolError, match="needs 1000"):
+        decode([frames[0], data[:-1]])
+    with pytest.raises(ProtocolError, match="1 buffer"):
+        decode([frames[0]])
+
+
+def test_peek_checks_version_and_type_only():
+    raw = peek(_raw(_request(poses="not checked by peek")))
+    assert raw["request_id"] == "r1" and raw["rig"]["sha256"] == SHA
+    with pytest.raises(ProtocolVersionError):
+        peek(_raw(_request(v="rigfit.render/0")))
+    with pytest.raises(ProtocolError, match="unknown message type"):
+        peek(_raw(_request(type="launch")))
+    with pytest.raises(ProtocolError, match="JSON"):
+        peek([b"\xff{"])

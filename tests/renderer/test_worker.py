@@ -1,6 +1,8 @@
 """The render worker over real ZeroMQ sockets: the test is the broker (a ROUTER on a random loopback port)
 and speaks rigfit.render/1 through rigfit_proto.framing; the engine is a fake."""
 import contextlib
+import tempfile
+from pathlib import Path
 import json
 import threading
 import time
@@ -14,6 +16,7 @@ from rigfit_proto.messages import (Disconnect, ErrorReply, Heartbeat, Ready, Ren
                                    RigRef)
 from rigfit_proto.pose import BoneChannels, Pose
 from rigfit_renderer.errors import RenderError, RigImportError
+from rigfit_renderer.rig_cache import RigCache
 from rigfit_renderer.worker import Worker
 
 SHA = "cd" * 32
@@ -32,11 +35,11 @@ class FakeEngine:
     def __init__(self):
         self.calls = []
 
-    def held_rigs(self) -> list[str]:
-        return [SHA]
+    def current(self) -> str | None:
+        return SHA
 
-    def render(self, rig: RigRef, poses: list[Pose]) -> list[np.ndarray]:
-        self.calls.append((rig, poses))
+    def render(self, folder, rig_id: str, poses: list[Pose], tick=None) -> list[np.ndarray]:
+        self.calls.append((rig_id, poses))
         images = []
         for i, pose in enumerate(poses):
             for name in pose.bones:
@@ -109,6 +112,11 @@ def broker(ctx):
 @contextlib.contextmanager
 def running_worker(address: str, ctx: zmq.Context, engine=None, **kwargs):
     """A Worker serving in a thread; stopped (and checked to stop) on exit."""
+    if "cache" not in kwargs:  # a cache that already holds rig SHA (as if fetched before)
+        root = Path(tempfile.mkdtemp(prefix="rigfit-test-cache-"))
+        (root / SHA).mkdir()
+        (root / SHA / "scene.blend").write_bytes(b"")
+        kwargs["cache"] = RigCache(root)
     worker = Worker(address, engine or FakeEngine(), worker_id="w-test", context=ctx, **kwargs)
     stop = threading.Event()
     thread = threading.Thread(target=worker.run, args=(stop,), daemon=True)
@@ -137,7 +145,7 @@ def test_ready_then_three_poses_in_order(ctx, broker):
         images = frames_to_images(reply.images, buffers)
         assert [int(img[0, 0, 0]) for img in images] == [0, 128, 255]
         assert [int(img[0, 0, 1]) for img in images] == [0, 1, 2]
-        assert engine.calls[0][0].sha256 == SHA and engine.calls[0][1] == poses
+        assert engine.calls[0][0] == SHA and engine.calls[0][1] == poses
 
 
 def test_render_errors_are_replied_and_the_worker_serves_on(ctx, broker):

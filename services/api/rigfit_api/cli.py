@@ -22,8 +22,6 @@ PLANNED = {
     "fit": "fit frames to the rig",
     "up": "the whole local stack",
     "keys": "API keys",
-    "curve": "CURVE key pairs",
-    "broker": "the render broker",
     "trainer": "a trainer claiming frames",
     "api": "the gateway",
 }
@@ -82,8 +80,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = add("renderer", "one render worker pulling work from a broker")
     w.add_argument("--connect", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
-    w.add_argument("--curve-dir", metavar="DIR")
+    w.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (worker.key_secret, broker.key)")
     w.add_argument("--heartbeat", type=float, default=1.0, metavar="S")
+    w.add_argument("--cache", metavar="DIR", help="where fetched rigs are kept (default ~/.cache/rigfit/rigs)")
+
+    b = add("broker", "the render broker between clients and render workers")
+    b.add_argument("--bind", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
+    b.add_argument("--curve-dir", metavar="DIR", help="CURVE keys; required for a non-loopback bind")
+    b.add_argument("--heartbeat", type=float, default=1.0, metavar="S")
+    b.add_argument("--max-queue", type=int, default=1024, metavar="N", help="queued batches before BUSY")
+
+    c = add("curve", "CURVE key pairs for broker, workers and clients")
+    c.add_argument("action", choices=["keygen"])
+    c.add_argument("--out", required=True, metavar="DIR")
 
     for name, help_ in PLANNED.items():
         sp = add(name, f"{help_} (not in this version yet)")
@@ -115,9 +124,26 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "renderer":
         from rigfit_renderer import commands
 
-        if args.curve_dir:
-            raise RigfitError("--curve-dir: CURVE authentication is not in this version yet; bind the broker on loopback")
-        commands.serve(args.connect, heartbeat_s=args.heartbeat, verbose=args.verbose)
+        commands.serve(args.connect, heartbeat_s=args.heartbeat, cache_dir=args.cache, curve_dir=args.curve_dir,
+                       verbose=args.verbose)
+        return 0
+    if args.command == "broker":
+        import signal
+        import threading
+
+        from rigfit_renderer.broker import serve
+
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        serve(args.bind, curve_dir=args.curve_dir, heartbeat_s=args.heartbeat, max_queue=args.max_queue,
+              stop_event=stop)
+        return 0
+    if args.command == "curve":
+        from rigfit_proto.curve import keygen
+
+        for role, path in keygen(args.out).items():
+            print(f"{role}: {path} (secret: {path}_secret)")
         return 0
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
@@ -134,7 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         return _run(args)
     except KeyboardInterrupt:
         return 130
-    except (RigfitError, ValueError, OSError) as e:
+    except Exception as e:  # noqa: BLE001 - the boundary: typed errors become one line, bugs keep a traceback
+        if not isinstance(e, (RigfitError, ValueError, OSError)) and not type(e).__module__.startswith("zmq"):
+            raise
         if args.debug:
             raise
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__

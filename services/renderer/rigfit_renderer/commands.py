@@ -105,18 +105,23 @@ def render(rig_or_reg: str, pose_path: str, out: str, *, verbose: bool = False) 
     return out
 
 
-def serve(connect: str, *, heartbeat_s: float = 1.0, verbose: bool = False) -> None:
+def serve(connect: str, *, heartbeat_s: float = 1.0, cache_dir: str | None = None, curve_dir: str | None = None,
+          verbose: bool = False) -> None:
     """Run one render worker until interrupted (Ctrl-C / SIGTERM)."""
     import signal
     import threading
 
+    from rigfit_proto.curve import client_security
+
     from .engine import BlenderEngine
+    from .rig_cache import RigCache
     from .worker import Worker
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    worker = Worker(connect, BlenderEngine(), heartbeat_s=heartbeat_s)
+    security = client_security(curve_dir, "worker") if curve_dir else None
+    worker = Worker(connect, BlenderEngine(), heartbeat_s=heartbeat_s, cache=RigCache(cache_dir), security=security)
     log.info("render worker pid %d connecting to %s", os.getpid(), connect)
     try:
         worker.run(stop_event=stop)

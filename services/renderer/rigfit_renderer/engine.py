@@ -36,10 +36,12 @@ class BlenderEngine:
         self._keys: dict[str, tuple[bpy.types.ShapeKey, float]] = {}
         self._touched: set[str] = set()
         self._touched_keys: set[str] = set()
+        self._rig_id: str | None = None
 
     # -- rigs -------------------------------------------------------------------------------
-    def held_rigs(self) -> list[str]:
-        return [self.registration.rig.sha256] if self.registration else []
+    def current(self) -> str | None:
+        """Bundle id of the loaded rig (as the worker named it), if any."""
+        return self._rig_id if self.registration else None
 
     def load(self, folder: str | Path) -> Registration:
         """Open a registration folder. Raises RenderError(rig_not_found | rig_load_failed)."""
@@ -72,19 +74,7 @@ class BlenderEngine:
             if kb is not None:
                 self._keys[f"{sk.mesh}/{sk.name}"] = (kb, kb.value)
         self._touched, self._touched_keys = set(), set()
-        self.registration, self.folder = reg, folder
-        return reg
-
-    def ensure(self, sha256: str | None, path: str | None) -> Registration:
-        """Make the rig `sha256` current, loading `path` if another (or none) is held."""
-        if self.registration and (sha256 is None or self.registration.rig.sha256 == sha256) and \
-                (path is None or self.folder == Path(path)):
-            return self.registration
-        if not path:
-            raise RenderError("rig_not_found", f"rig {sha256} is not loaded here and the request gives no path")
-        reg = self.load(path)
-        if sha256 and reg.rig.sha256 != sha256:
-            raise RenderError("rig_not_found", f"{path} holds rig {reg.rig.sha256[:12]}, not {sha256[:12]}")
+        self.registration, self.folder, self._rig_id = reg, folder, None
         return reg
 
     # -- poses ------------------------------------------------------------------------------
@@ -131,9 +121,19 @@ class BlenderEngine:
         self.apply(pose)
         return render_path.render_rgb(bpy.context.scene)
 
-    def render(self, rig, poses: list[Pose]) -> list[np.ndarray]:
-        """Worker entry point: `rig` has .sha256 and .path (rigfit_proto.messages.RigRef)."""
-        self.ensure(rig.sha256, rig.path)
-        for p in poses:  # refuse the whole batch before rendering any of it
+    def render(self, folder: Path, rig_id: str, poses: list[Pose], tick=None) -> list[np.ndarray]:
+        """Worker entry point: load `folder` unless `rig_id` is current, then render every pose in order.
+
+        The whole batch is checked before any pose renders; tick() (if given) runs between renders.
+        """
+        if self._rig_id != rig_id or self.registration is None:
+            self.load(folder)
+            self._rig_id = rig_id
+        for p in poses:
             self._check(p)
-        return [self.render_pose(p) for p in poses]
+        out = []
+        for p in poses:
+            out.append(self.render_pose(p))
+            if tick is not None:
+                tick()
+        return out
