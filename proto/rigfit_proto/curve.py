@@ -28,6 +28,7 @@ from .errors import RigfitError
 
 log = logging.getLogger("rigfit.curve")
 ROLES = ("broker", "worker", "client")
+ZAP_DOMAIN = "rigfit"
 
 
 class SecurityError(RigfitError):
@@ -81,6 +82,7 @@ class ServerSecurity:
     authorized: Path
 
     def apply(self, sock: zmq.Socket) -> None:
+        sock.zap_domain = ZAP_DOMAIN.encode()
         sock.curve_publickey = self.public
         sock.curve_secretkey = self.secret
         sock.curve_server = True
@@ -88,7 +90,7 @@ class ServerSecurity:
     def start_authenticator(self, context: zmq.Context) -> ThreadAuthenticator:
         auth = _LoggingAuthenticator(context, log=log)
         auth.start()
-        auth.configure_curve(domain="*", location=str(self.authorized))
+        auth.configure_curve(domain=ZAP_DOMAIN, location=str(self.authorized))
         return auth
 
 

@@ -162,6 +162,7 @@ class Status(_Header):
     queued: int = 0
     inflight: int = 0
     rigs: list[Sha256] = Field(default_factory=list)
+    busy_pids: list[int] = Field(default_factory=list)  # process ids of the workers rendering now
 
 
 Header = Union[Ready, Heartbeat, RenderRequest, RenderReply, ErrorReply, Disconnect, RigFetch, RigChunk, RigPut,

@@ -98,7 +98,6 @@ class Broker:
         self.sock.linger = 0
         self.sock.router_handover = False
         if security is not None:
-            self.sock.zap_domain = b"rigfit"
             security.apply(self.sock)
         self.sock.bind(bind)
         self.address = self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -143,7 +142,8 @@ class Broker:
     def status(self) -> Status:
         return Status(workers=len(self.workers), idle=sum(w.task is None for w in self.workers.values()),
                       queued=sum(map(len, self.queues.values())),
-                      inflight=sum(w.task is not None for w in self.workers.values()), rigs=list(self.store.bundles))
+                      inflight=sum(w.task is not None for w in self.workers.values()), rigs=list(self.store.bundles),
+                      busy_pids=[w.pid for w in self.workers.values() if w.task is not None])
 
     # -- messages -------------------------------------------------------------------------------
     def _send(self, rid: bytes, header, buffers=()) -> None:
