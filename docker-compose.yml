@@ -1,12 +1,19 @@
-# Placeholder until the gateway issue: the renderer is the only service with a command of its own so far.
-# The broker, trainer, api and PostgreSQL services arrive with their issues.
+# Placeholder until the gateway issue (api, trainer, PostgreSQL and health checks arrive with it).
+# The render pool: one broker and N render workers (`docker compose up --scale renderer=8`).
+# Inside one compose network the broker binds all interfaces, so CURVE keys are required
+# (`rigfit curve keygen --out keys`, mounted read-only).
 services:
+  broker:
+    build: .
+    command: ["rigfit", "broker", "--bind", "tcp://0.0.0.0:5555", "--curve-dir", "/keys"]
+    volumes:
+      - ${RIGFIT_CURVE_DIR:?set RIGFIT_CURVE_DIR to a folder made by rigfit curve keygen}:/keys:ro
   renderer:
     build: .
-    command: ["rigfit", "renderer", "--connect", "${RIGFIT_BROKER:?set RIGFIT_BROKER, e.g. tcp://broker:5555}"]
-    environment:
-      RIGFIT_CONNECT: ${RIGFIT_BROKER:?set RIGFIT_BROKER}
+    command: ["rigfit", "renderer", "--connect", "tcp://broker:5555", "--curve-dir", "/keys", "--cache", "/cache"]
+    depends_on: [broker]
     volumes:
-      - rigfit-data:/data
+      - ${RIGFIT_CURVE_DIR:?set RIGFIT_CURVE_DIR}:/keys:ro
+      - rigfit-cache:/cache
 volumes:
-  rigfit-data: {}
+  rigfit-cache: {}
