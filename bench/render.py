@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 from rigfit_proto import framing
+from rigfit_proto.bundle import bundle_id
 from rigfit_proto.messages import Heartbeat, RenderRequest, RigRef
 from rigfit_proto.pose import Pose
 
@@ -203,7 +204,7 @@ def zmq_bench(reg_dir: Path, regj: dict, neutral: dict, n: int, batch: int, seed
     import psutil
 
     rng = np.random.default_rng(seed)
-    rig = RigRef(sha256=regj["rig"]["sha256"], path=str(reg_dir))
+    rig = RigRef(sha256=bundle_id(reg_dir), path=str(reg_dir))  # rigs are named by their bundle
     sizes = [min(batch, n - i) for i in range(0, n, batch)]
     batches = [[random_pose(rng, regj, neutral) for _ in range(k)] for k in [batch, batch] + sizes]
     broker, worker = Broker(), None

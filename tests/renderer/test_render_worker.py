@@ -16,9 +16,10 @@ import zmq
 
 from conftest import rigfit_cli, subprocess_env
 from rigfit_proto import framing
-from rigfit_proto.messages import Disconnect, ErrorReply, Heartbeat, Ready, RenderReply, RenderRequest, RigRef
+from rigfit_proto.bundle import bundle_id
+from rigfit_proto.messages import (Disconnect, ErrorReply, Heartbeat, Ready, RenderReply, RenderRequest, RigFetch,
+                                   RigRef)
 from rigfit_proto.pose import BoneChannels, Pose
-from rigfit_proto.registration import Registration
 
 JAW_OPEN = Pose(bones={"Chin": BoneChannels(rotation_quaternion=(0.966, 0.259, 0.0, 0.0))})
 
@@ -67,8 +68,7 @@ def worker(broker, registered):
 
 
 def request(sock, rid, reg_dir, poses, request_id="r1"):
-    reg = Registration.load(reg_dir)
-    msg = RenderRequest(request_id=request_id, rig=RigRef(sha256=reg.rig.sha256, path=str(reg_dir)), poses=poses)
+    msg = RenderRequest(request_id=request_id, rig=RigRef(sha256=bundle_id(reg_dir), path=str(reg_dir)), poses=poses)
     sock.send_multipart([rid, *framing.encode(msg)])
     _, header, buffers = recv(sock, rid=rid)
     return header, buffers
@@ -101,11 +101,14 @@ def test_worker_renders_batches_and_survives_bad_requests(worker, registered, tm
     sock.send_multipart([rid, json.dumps(raw).encode()])
     _, header, _ = recv(sock, rid=rid)
     assert isinstance(header, ErrorReply) and header.code == "bad_request"
-    # a registration folder that does not exist
+    # a registration folder that does not exist here: the worker asks the broker, which does not have it
     msg = RenderRequest(request_id="r4", rig=RigRef(sha256="1" * 64, path=str(tmp_path / "nope")), poses=[Pose()])
     sock.send_multipart([rid, *framing.encode(msg)])
     _, header, _ = recv(sock, rid=rid)
-    assert isinstance(header, ErrorReply) and header.code == "rig_not_found"
+    assert isinstance(header, RigFetch) and header.rig == "1" * 64
+    sock.send_multipart([rid, *framing.encode(ErrorReply(code="rig_not_found", message="no such rig"))])
+    _, header, _ = recv(sock, rid=rid)
+    assert isinstance(header, ErrorReply) and header.code == "rig_not_found" and header.request_id == "r4"
 
     header, buffers = request(sock, rid, folder, [JAW_OPEN], request_id="r5")
     assert isinstance(header, RenderReply)

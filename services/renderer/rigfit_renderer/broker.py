@@ -192,15 +192,18 @@ class Broker:
             self._lost(worker, "disconnected", died=False)
 
     def _on_reply(self, rid, worker, raw, frames) -> None:
-        task = worker.task if worker is not None else self.orphans.pop(rid, None)
-        if worker is None:
+        request_id = raw.get("request_id")
+        if worker is None:  # declared dead, yet it answered: the answer still counts if nobody else's came first
+            task = self.orphans.pop(rid, None)
             self._send(rid, Disconnect(reason="unknown worker: send READY"))
         else:
-            worker.task, worker.current, worker.used_at = None, task.rig if task else worker.current, time.monotonic()
-            if task is not None:
+            task = worker.task
+            if task is not None and task.request_id == request_id:
+                worker.task, worker.current, worker.used_at = None, task.rig, time.monotonic()
                 worker.rigs.add(task.rig)
-        if task is None or raw.get("request_id") != task.request_id:
-            log.warning("dropped a %s for no task in flight from %s", raw["type"], rid.hex())
+        if task is None or request_id != task.request_id:
+            log.warning("dropped a %s (request %s) from %s: not the batch it has in flight", raw["type"],
+                        request_id, rid.hex())
             return
         if self.pending.pop((task.client, task.request_id), None) is None:
             return  # already answered (a late reply from a worker declared dead)
