@@ -31,7 +31,7 @@ def test_corrupt_or_foreign_archives_are_refused(tmp_path):
     d = folder(tmp_path)
     rid, data = pack(d)
     flipped = bytearray(data)
-    flipped[700] ^= 0xFF  # inside scene.blend's bytes
+    flipped[1536 + 10] ^= 0xFF  # inside scene.blend (the 2nd member: after 2 headers and 1 data block)
     with pytest.raises(BundleError, match="corrupted"):
         verify(bytes(flipped), rid)
     with pytest.raises(BundleError, match="malformed|exactly"):
