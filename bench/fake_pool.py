@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """FAKE render workers for bench/pool.py (not a test helper): N DEALER sockets in ONE process served by one
-poll loop, speaking the real rigfit.render/1 messages (rigfit_proto.framing / messages), no Blender.
+poll loop, speaking the real rigfit.render/1 messages (rigfit_proto.framing / messages), no Blender. Also
+`RawClient`, the benchmark's client that pre-encodes its REQUEST so that its cost does not hide the broker's.
 
     python bench/fake_pool.py ADDR [--n 16] [--delay S] [--heartbeat S] [--rig SHA256] [--events]
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import os
 import signal
 import sys
@@ -25,11 +27,13 @@ import time
 import numpy as np
 import zmq
 from rigfit_proto import framing
-from rigfit_proto.messages import Disconnect, Heartbeat, ImageMeta, Ready, RenderReply
+from rigfit_proto.messages import Disconnect, Heartbeat, ImageMeta, Ready, RenderReply, RenderRequest, RigRef, Status
+from rigfit_proto.pose import Pose
 
 FAKE_RIG = hashlib.sha256(b"rigfit fake rig").hexdigest()  # what the fakes say they hold
 IMAGE = np.zeros((8, 8, 3), np.uint8)
 META = ImageMeta(shape=IMAGE.shape)
+SMALL_POSE = Pose.model_validate({"bones": {"jaw": {"location": [0.0, 0.0, 0.001]}}})
 
 
 class FakePool:
@@ -118,6 +122,84 @@ class FakePool:
             s.send_multipart(bye)
             s.close(linger=200)
         self.ctx.term()
+
+
+class RawClient:
+    """A DEALER client without RenderPool: its 1-pose REQUEST is framing.encode'd once and only the
+    request_id (16 digits) changes in the JSON bytes; replies are read with framing.peek (no pydantic).
+    With no address it binds a loopback port instead, for a fake to connect to (the direct path)."""
+
+    def __init__(self, ctx: zmq.Context, address: str | None = None):
+        self.sock = ctx.socket(zmq.DEALER)
+        self.sock.linger, self.sock.sndhwm, self.sock.rcvhwm = 0, 100_000, 100_000
+        if address:
+            self.sock.connect(address)
+        else:
+            self.sock.bind("tcp://127.0.0.1:*")
+        self.address = address or self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        mark = "R" * 16
+        hdr = framing.encode(RenderRequest(request_id=mark, rig=RigRef(sha256=FAKE_RIG), poses=[SMALL_POSE]))[0]
+        self.pre, self.post = hdr.split(mark.encode())
+        self.ids = itertools.count()
+
+    def send(self, header: RenderRequest | None = None) -> str:
+        """Send the pre-encoded request (or `header` with a fresh request_id); returns the request_id."""
+        rid = f"{next(self.ids):016d}"
+        if header is None:
+            self.sock.send(self.pre + rid.encode() + self.post)
+        else:
+            self.sock.send_multipart(framing.encode(header.model_copy(update={"request_id": rid})))
+        return rid
+
+    def recv(self, timeout_s: float) -> dict:
+        if not self.sock.poll(int(1000 * timeout_s)):
+            raise TimeoutError(f"no message in {timeout_s:.1f} s")
+        return framing.peek(self.sock.recv_multipart())
+
+    def answer(self, rid: str, timeout_s: float = 10.0) -> dict:
+        """The REPLY to request `rid` (skipping READY / HEARTBEAT / other answers); raises on an ERROR."""
+        deadline = time.monotonic() + timeout_s
+        while (h := self.recv(max(0.001, deadline - time.monotonic()))).get("request_id") != rid:
+            pass
+        if h["type"] != "reply":
+            raise RuntimeError(f"{h['type']} {h.get('code')}: {h.get('message')}")
+        return h
+
+    def status(self, timeout_s: float = 5.0) -> dict:
+        self.sock.send_multipart(framing.encode(Status()))
+        deadline = time.monotonic() + timeout_s
+        while (h := self.recv(max(0.001, deadline - time.monotonic())))["type"] != "status":
+            pass
+        return h
+
+    def round_trips(self, n: int) -> list[float]:
+        """n round trips, one request in flight: seconds each."""
+        lat = []
+        for _ in range(n):
+            t = time.perf_counter()
+            self.answer(self.send())
+            lat.append(time.perf_counter() - t)
+        return lat
+
+    def blast(self, total: int, window: int) -> int:
+        """`total` requests, up to `window` in flight; returns the replies counted (== total)."""
+        sent = done = 0
+        while done < total:
+            while sent < total and sent - done < window:
+                self.send()
+                sent += 1
+            if not self.sock.poll(10_000):
+                raise TimeoutError(f"{sent - done} batches unanswered for 10 s")
+            while True:
+                try:
+                    h = framing.peek(self.sock.recv_multipart(zmq.NOBLOCK))
+                except zmq.Again:
+                    break
+                if h["type"] == "reply":
+                    done += 1
+                elif h["type"] == "error":
+                    raise RuntimeError(f"error {h.get('code')}: {h.get('message')}")
+        return done
 
 
 def main(argv=None) -> int:

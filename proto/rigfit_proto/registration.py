@@ -47,6 +47,14 @@ class SearchSpace(_Open):
         return value
 
 
+class Channels(_Open):
+    """A pose bone's channels as Blender stores them (location, rotation_quaternion w-first, scale)."""
+
+    location: tuple[float, float, float]
+    rotation_quaternion: tuple[float, float, float, float]
+    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
 class FacialControl(_Open):
     name: str
     parent: str | None
@@ -57,6 +65,7 @@ class FacialControl(_Open):
     search_space: SearchSpace
     kind: Literal["bone", "eye"] = "bone"
     moves_vertices: int = 0
+    neutral: Channels | None = None  # the neutral pose's channels: search-space deltas apply to these
 
 
 class ExcludedBone(_Open):

@@ -20,7 +20,7 @@ import numpy as np
 
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import (
-    Camera, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, SearchSpace, ShapeKey,
+    Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, SearchSpace, ShapeKey,
 )
 
 from . import geometry, naming, search_space
@@ -211,6 +211,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
                 impact_map=(imp := impact_filename(b, taken)), influence_map="influence/" + imp[len("impact/"):],
                 search_space=SearchSpace(**search_space.search_space(face_height, info)),
                 kind="eye" if info.is_eye else "bone",
+                neutral=Channels(location=tuple(pb.location), rotation_quaternion=tuple(pb.rotation_quaternion),
+                                 scale=tuple(pb.scale)),
                 moves_vertices=int(((p.location > tol) | (p.rotation > tol)).sum())))
         if not facial:
             warnings.append(f"no facial controls found below {head!r}: only head motion can be fitted "
