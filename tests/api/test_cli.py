@@ -77,7 +77,7 @@ def test_render_help_lists_the_flags():
         assert flag in proc.stdout, flag
 
 
-@pytest.mark.parametrize("verb", ["fit", "up", "keys", "curve", "broker", "trainer", "api"])
+@pytest.mark.parametrize("verb", ["up", "keys", "trainer", "api"])
 def test_planned_verb_is_a_clean_error(verb):
     assert_clean_error(rigfit(verb, "x"), f"rigfit {verb}")
 
@@ -88,6 +88,9 @@ def test_planned_verb_is_a_clean_error(verb):
     (["register", "x.glb", "--out", "o", "--resolution", "abc"], ["--resolution", "abc"]),
     (["register", "x.glb", "--out", "o", "--bogus"], ["--bogus"]),
     (["render", "x.glb", "--out", "x.png"], ["--pose"]),
+    (["fit", "x"], ["--out"]),
+    (["broker"], ["--bind"]),
+    (["curve", "x", "--out", "o"], ["keygen"]),
 ])
 def test_usage_errors_are_one_line(args, needles, tmp_path):
     assert_clean_error(rigfit(*args, cwd=tmp_path), *needles)

@@ -19,7 +19,6 @@ from rigfit_proto.errors import RigfitError
 from . import __version__
 
 PLANNED = {
-    "fit": "fit frames to the rig",
     "up": "the whole local stack",
     "keys": "API keys",
     "trainer": "a trainer claiming frames",
@@ -84,6 +83,18 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--heartbeat", type=float, default=1.0, metavar="S")
     w.add_argument("--cache", metavar="DIR", help="where fetched rigs are kept (default ~/.cache/rigfit/rigs)")
 
+    f = add("fit", "fit frames (images, folders, or one video) to the rig; writes the animation")
+    f.add_argument("rig", metavar="RIG_OR_REG", help="a rig file or a registration folder")
+    f.add_argument("frames", nargs="+", metavar="FRAME")
+    f.add_argument("--out", required=True, metavar="ANIM", help=".json, .fbx, .bvh, .glb or .blend")
+    f.add_argument("--method", metavar="NAME", help="approximator (default), cmaes or autoencoder")
+    f.add_argument("--workers", type=int, default=2, metavar="N", help="render workers of the embedded pool")
+    f.add_argument("--broker", metavar="ADDR", help="use an existing render pool instead of starting one")
+    f.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
+    f.add_argument("--fps", type=float, metavar="F", help="frames per second (default: the video's, else 24)")
+    f.add_argument("--start-frame", type=int, default=0, metavar="K")
+    f.add_argument("--options", metavar="JSON", help='job options, e.g. {"budget": {"renders": 300}}')
+
     b = add("broker", "the render broker between clients and render workers")
     b.add_argument("--bind", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
     b.add_argument("--curve-dir", metavar="DIR", help="CURVE keys; required for a non-loopback bind")
@@ -127,6 +138,12 @@ def _run(args: argparse.Namespace) -> int:
         commands.serve(args.connect, heartbeat_s=args.heartbeat, cache_dir=args.cache, curve_dir=args.curve_dir,
                        verbose=args.verbose)
         return 0
+    if args.command == "fit":
+        from rigfit_trainer.cli_fit import run_fit
+
+        return run_fit(args.rig, args.frames, args.out, method=args.method, options=args.options,
+                       workers=args.workers, broker=args.broker, curve_dir=args.curve_dir, fps=args.fps,
+                       start_frame=args.start_frame)
     if args.command == "broker":
         import signal
         import threading

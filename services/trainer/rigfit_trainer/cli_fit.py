@@ -1,0 +1,97 @@
+"""`rigfit fit RIG_OR_REG FRAME... --out ANIM.(json|fbx|bvh|glb|blend)` (CONTRACT.md command line).
+
+A rig file is registered first (`rigfit register`, in a subprocess: the trainer never imports bpy); the
+frames are fitted through the embedded pool (`--workers N`) or an existing one (`--broker ADDR`); the
+animation is written as JSON, or exported through the renderer (`python -m rigfit_renderer.export`).
+Exit 0 when every frame was fitted, 2 when some were not (the others are still written), 1 on bad input.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from rigfit_proto.errors import RigfitError
+from rigfit_proto.registration import FILENAME, Registration
+
+from .fit import FitOutcome, FrameReport, fit_frames
+from .frames import read_frames
+from .options import parse_options
+
+OUT_EXT = (".json", ".fbx", ".bvh", ".glb", ".gltf", ".blend")
+
+
+def _rigfit() -> str:
+    return str(Path(sys.executable).parent / "rigfit")
+
+
+def _registration(src: Path, stack: contextlib.ExitStack) -> Path:
+    if (src / FILENAME).is_file():
+        return src
+    folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rigfit-fit-reg-")))
+    proc = subprocess.run([_rigfit(), "register", str(src), "--out", str(folder)], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RigfitError((proc.stderr.strip().splitlines() or ["registration failed"])[-1].removeprefix("rigfit: error: "))
+    return folder
+
+
+def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".json":
+        out.write_text(json.dumps(outcome.animation, indent=1) + "\n")
+        return
+    with tempfile.TemporaryDirectory(prefix="rigfit-anim-") as tmp:
+        anim = Path(tmp) / "anim.json"
+        anim.write_text(json.dumps(outcome.animation))
+        proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.export", str(reg_dir), str(anim), str(out)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            msg = (proc.stderr.strip().splitlines() or ["export failed"])[-1].removeprefix("rigfit: error: ")
+            raise RigfitError(f"export to {out.name} failed: {msg}")
+
+
+def _print_frame(total: int | None):
+    def show(r: FrameReport) -> None:
+        of = f"/{total}" if total else ""
+        gain = 1 - r.loss / r.neutral_loss if r.neutral_loss > 0 else 0.0
+        print(f"frame {r.n + 1}{of}  {r.source}  loss {r.loss:.5f} (neutral {r.neutral_loss:.5f}, "
+              f"{100 * gain:.0f}% lower)  {r.renders} renders  {r.seconds:.1f} s", file=sys.stderr, flush=True)
+    return show
+
+
+def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None, options: str | None = None,
+            workers: int = 2, broker: str | None = None, curve_dir: str | None = None, fps: float | None = None,
+            start_frame: int = 0) -> int:
+    out_path = Path(out)
+    if out_path.suffix.lower() not in OUT_EXT:
+        raise RigfitError(f"--out {out_path.name}: the animation is written as one of {', '.join(OUT_EXT)}")
+    opts = parse_options(options, method)
+    if workers < 1:
+        raise RigfitError("--workers must be at least 1")
+    with contextlib.ExitStack() as stack:
+        reg_dir = _registration(Path(rig), stack)
+        reg = Registration.load(reg_dir)
+        items, video_fps = read_frames(frames, reg.camera.resolution, reg.render.background)
+        items = list(items)
+        if broker:
+            from rigfit_proto.client import RenderPool
+            from rigfit_proto.curve import client_security
+
+            security = client_security(curve_dir, "client") if curve_dir else None
+            pool = stack.enter_context(RenderPool(broker, security=security))
+        else:
+            from .local_pool import LocalPool
+
+            local = stack.enter_context(LocalPool(workers=workers))
+            pool = stack.enter_context(local.client())
+        outcome = fit_frames(reg_dir, items, opts, pool, fps=video_fps or fps or 24.0, start_frame=start_frame,
+                             on_frame=_print_frame(len(items)))
+        _write(outcome, reg_dir, out_path)
+    print(str(out_path))
+    for source, why in outcome.failed:
+        print(f"rigfit: frame not fitted: {source}: {why}", file=sys.stderr)
+    return 2 if outcome.failed else 0

@@ -1,0 +1,104 @@
+"""Fitting a sequence of frames: the loop behind `rigfit fit` (and, later, the gateway's trainers).
+
+fit_frames(reg_dir, frames, options, pool) renders through a RenderPool (embedded or remote: one code
+path), fits every frame in order with the chosen method (a single frame starts from neutral; each next
+frame warm-starts from the previous fit) and returns the animation document (format rigfit.animation/1)
+plus the frames it could not fit. Ground truth never enters here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rigfit_proto.bundle import bundle_id
+from rigfit_proto.client import RenderPool
+from rigfit_proto.protocol import MAX_POSES
+from rigfit_proto.registration import Registration
+
+from .frames import FrameError
+from .imaging import pixel_loss, prepare
+from .methods.base import Progress
+from .options import JobOptions
+from .params import ControlSpace
+
+
+def load_method(name: str, options: dict):
+    """The Method class of rigfit_trainer.methods.<name>, built with its options (ValueError if unknown)."""
+    module = importlib.import_module(f"rigfit_trainer.methods.{name}")
+    return module.Method(**options)
+
+
+@dataclass
+class FrameReport:
+    n: int
+    source: str
+    loss: float
+    neutral_loss: float
+    renders: int
+    seconds: float
+    preview: tuple[np.ndarray, np.ndarray] | None = None  # (target, fit) RGB
+
+
+@dataclass
+class FitOutcome:
+    animation: dict
+    failed: list[tuple[str, str]] = field(default_factory=list)  # (source, why)
+    reports: list[FrameReport] = field(default_factory=list)
+
+
+def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool: RenderPool, *, fps: float = 24.0,
+               start_frame: int = 0, on_frame: Callable[[FrameReport], None] | None = None,
+               on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
+               keep_previews: bool = False) -> FitOutcome:
+    """Fit every frame; a frame that fails (unreadable, wrong size, refused by the pool) is named, not fatal."""
+    reg = Registration.load(reg_dir)
+    space = ControlSpace(reg, options.bones)
+    rig = pool.add_rig(reg_dir)
+
+    def render(us: list[np.ndarray]) -> list[np.ndarray]:
+        poses = space.to_poses(us)
+        chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
+        return [img for batch in pool.render_batches(rig, chunks) for img in batch]
+
+    method = load_method(options.method, options.method_options)
+    (neutral_img,) = render([space.neutral()])
+    out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
+           "fps": fps, "start_frame": start_frame, "frames": [],
+           "registration_bundle": bundle_id(reg_dir), "method": options.method}
+    outcome = FitOutcome(out)
+    u_prev = space.neutral()
+    for n, item in enumerate(frames):
+        if stop is not None and stop.is_set():
+            break
+        if isinstance(item, FrameError):
+            outcome.failed.append((item.source, item.message))
+            continue
+        source, target = item
+        t0 = time.monotonic()
+        try:
+            result = method.fit(target, space, render, options.to_budget(), init=u_prev, progress=on_progress,
+                                stop=stop)
+        except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others
+            outcome.failed.append((source, f"{type(e).__name__}: {e}"))
+            continue
+        u_prev = result.u
+        pose = space.to_pose(result.u, options.expressiveness)
+        out["frames"].append({
+            "frame": start_frame + n, "source": source, "loss": result.loss, "confidence": None, "flags": [],
+            "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()}, "shape_keys": {}})
+        report = FrameReport(n, source, result.loss, pixel_loss(prepare(target), prepare(neutral_img)),
+                             result.renders, time.monotonic() - t0)
+        if keep_previews:
+            (fit_img,) = render([result.u])
+            report.preview = (target, fit_img)
+        outcome.reports.append(report)
+        if on_frame is not None:
+            on_frame(report)
+    return outcome

@@ -1,0 +1,151 @@
+"""Target frames in: image files, folders of images (natural sort) or one video (PyAV).
+
+Contract (CONTRACT.md, command line): frames of the registration's aspect ratio are resampled to its
+resolution; RGBA is composited on the registration's background; grayscale is expanded; any other aspect
+ratio is an error. Each frame comes out as (source label, (H, W, 3) uint8 RGB) or as a FrameError for that
+frame alone, so one bad frame does not lose the others.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rigfit_proto.errors import RigfitError
+
+IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+VIDEO_EXT = {".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v"}
+MIN_SIDE, MAX_SIDE = 32, 4096
+ASPECT_TOL = 0.01
+
+
+class FramesError(RigfitError):
+    """The frame list itself is unusable (no frames, unknown file type, an unreadable video)."""
+
+
+@dataclass
+class FrameError:
+    source: str
+    message: str
+
+
+def natural_key(name: str):
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def expand(paths: list[str]) -> tuple[list[Path], Path | None]:
+    """(image files in order, or the one video). Raises FramesError for empty folders, unknown types, mixes."""
+    images: list[Path] = []
+    video = None
+    for raw in paths:
+        p = Path(raw)
+        if p.is_dir():
+            found = sorted((q for q in p.iterdir() if q.suffix.lower() in IMAGE_EXT), key=lambda q: natural_key(q.name))
+            if not found:
+                raise FramesError(f"folder {p} holds no images ({', '.join(sorted(IMAGE_EXT))})")
+            images += found
+        elif not p.exists():
+            raise FramesError(f"{p} does not exist")
+        elif p.suffix.lower() in VIDEO_EXT:
+            if video is not None or len(paths) > 1:
+                raise FramesError("give one video, or image files/folders, not both")
+            video = p
+        elif p.suffix.lower() in IMAGE_EXT:
+            images.append(p)
+        else:
+            raise FramesError(f"{p.name}: unknown frame type {p.suffix or '(none)'}: give images or one video")
+    if not images and video is None:
+        raise FramesError("no frames given")
+    return images, video
+
+
+def conform(img: np.ndarray, resolution: tuple[int, int], background: tuple[float, float, float]) -> np.ndarray:
+    """Any decoded image -> (H, W, 3) uint8 RGB at `resolution` (W, H). Raises ValueError with what is wrong."""
+    import cv2
+
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise ValueError(f"unsupported pixel format {img.dtype} {img.shape}")
+    h, w = img.shape[:2]
+    if min(h, w) < MIN_SIDE or max(h, w) > MAX_SIDE:
+        raise ValueError(f"{w}x{h} pixels: frames must be {MIN_SIDE} to {MAX_SIDE} pixels a side")
+    want_w, want_h = resolution
+    if abs(w / h - want_w / want_h) > ASPECT_TOL * want_w / want_h:
+        raise ValueError(f"aspect ratio {w}x{h} does not match the registration's {want_w}x{want_h}: crop the frames")
+    if img.shape[2] == 4:
+        alpha = img[:, :, 3:4].astype(np.float32) / 255.0
+        bg = np.array(background, np.float32) * 255.0
+        img = (img[:, :, :3].astype(np.float32) * alpha + bg * (1 - alpha) + 0.5).astype(np.uint8)
+    if (w, h) != (want_w, want_h):
+        interp = cv2.INTER_AREA if w > want_w else cv2.INTER_LINEAR
+        img = cv2.resize(img, (want_w, want_h), interpolation=interp)
+    return np.ascontiguousarray(img)
+
+
+def read_frames(paths: list[str], resolution: tuple[int, int], background=(0.0, 0.0, 0.0)
+                ) -> tuple[Iterator[tuple[str, np.ndarray] | FrameError], float | None]:
+    """(iterator of frames in order, the video's fps or None). Per-frame problems come as FrameError."""
+    images, video = expand(paths)
+    if video is not None:
+        return _video(video, resolution, background), _video_fps(video)
+    return _images(images, resolution, background), None
+
+
+def _images(files, resolution, background):
+    import cv2
+
+    for f in files:
+        data = np.fromfile(str(f), np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+        if img is None:
+            yield FrameError(f.name, f"{f.name} is not a readable image")
+            continue
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+        try:
+            yield f.name, conform(img, resolution, background)
+        except ValueError as e:
+            yield FrameError(f.name, f"{f.name}: {e}")
+
+
+def _video_fps(path: Path) -> float | None:
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            rate = c.streams.video[0].average_rate if c.streams.video else None
+            return float(rate) if rate else None
+    except (av.FFmpegError, IndexError):
+        return None
+
+
+def _video(path: Path, resolution, background):
+    import av
+
+    try:
+        container = av.open(str(path))
+    except av.FFmpegError as e:
+        raise FramesError(f"{path.name} is not a readable video: {e}") from None
+    with container:
+        if not container.streams.video:
+            raise FramesError(f"{path.name} has no video stream")
+        count = 0
+        try:
+            for frame in container.decode(video=0):
+                label = f"{path.name}#{count}"
+                count += 1
+                try:
+                    yield label, conform(frame.to_ndarray(format="rgb24"), resolution, background)
+                except ValueError as e:
+                    yield FrameError(label, f"{label}: {e}")
+        except av.FFmpegError as e:
+            yield FrameError(f"{path.name}#{count}", f"{path.name}: decoding stopped at frame {count}: {e}")
+        if count == 0:
+            raise FramesError(f"{path.name} holds no frames")

@@ -1,0 +1,88 @@
+"""Job options (CONTRACT.md "Job options"): parsed once, refused loudly when not supported yet.
+
+{"method": NAME, "budget": {"renders": N} | {"seconds": S} | {"iterations": N}, "bones": [NAMES],
+ "smoothing": 0..1, "expressiveness": 0..2, "head_motion": true|false}
+This version fits facial controls only, frame by frame with warm starts: `smoothing` > 0 and
+`head_motion: true` are refused with option_unsupported (never ignored silently).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from rigfit_proto.errors import RigfitError
+from rigfit_proto.pose import validation_summary
+
+from .methods.base import Budget
+
+METHODS = ("approximator", "cmaes", "autoencoder")
+DEFAULT_METHOD = "approximator"
+DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
+
+
+class OptionError(RigfitError):
+    """Bad job options; `code` is option_unsupported or bad_options."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code, self.message = code, message
+
+
+class BudgetOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    renders: int | None = Field(None, gt=0)
+    seconds: float | None = Field(None, gt=0)
+    iterations: int | None = Field(None, gt=0)
+
+
+class JobOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    method: str = DEFAULT_METHOD
+    budget: BudgetOptions = Field(default_factory=lambda: BudgetOptions(**DEFAULT_BUDGET))
+    bones: list[str] | None = None
+    smoothing: float = Field(0.0, ge=0.0, le=1.0)
+    expressiveness: float = Field(1.0, ge=0.0, le=2.0)
+    head_motion: bool = False
+    method_options: dict[str, Any] = Field(default_factory=dict)  # passed to the method (rigfit extension)
+
+    @field_validator("method")
+    @classmethod
+    def _known(cls, v: str) -> str:
+        if v not in METHODS:
+            raise ValueError(f"unknown method {v!r}: choose one of {', '.join(METHODS)}")
+        return v
+
+    def to_budget(self) -> Budget:
+        return Budget(self.budget.renders, self.budget.seconds, self.budget.iterations)
+
+
+def parse_options(text: str | dict | None, method: str | None = None) -> JobOptions:
+    """Options from JSON text or a dict (+ a --method flag, which wins). Raises OptionError."""
+    raw: dict = {}
+    if isinstance(text, dict):
+        raw = dict(text)
+    elif text:
+        try:
+            raw = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise OptionError("bad_options", f"--options is not JSON: {e}") from None
+        if not isinstance(raw, dict):
+            raise OptionError("bad_options", "--options must be a JSON object")
+    if method:
+        raw["method"] = method
+    known = set(JobOptions.model_fields)
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise OptionError("option_unsupported", f"this version does not support option(s) {', '.join(unknown)}")
+    try:
+        opts = JobOptions.model_validate(raw)
+    except ValidationError as e:
+        raise OptionError("bad_options", validation_summary(e)) from None
+    if opts.smoothing > 0:
+        raise OptionError("option_unsupported", "smoothing > 0 is not supported yet (frames are fitted one by one)")
+    if opts.head_motion:
+        raise OptionError("option_unsupported", "head_motion is not supported yet: only facial controls are fitted")
+    return opts
