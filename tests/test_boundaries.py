@@ -25,7 +25,7 @@ if "rigfit_api.cli" in mods:  # building the parser and failing a planned verb m
     cli.build_parser()
     import contextlib, io
     with contextlib.redirect_stderr(io.StringIO()):
-        extra["fit_rc"] = cli.main(["fit", "x"])
+        extra["fit_rc"] = cli.main(["up", "x"])
 print("PROBE " + json.dumps({"bpy": "bpy" in sys.modules, **extra,
                              "renderer_mods": sorted(k for k in sys.modules if k.startswith("rigfit_renderer"))}))
 """
@@ -42,7 +42,11 @@ def probe(*modules: str) -> dict:
 def test_proto_trainer_api_do_not_import_bpy():
     got = probe("rigfit_proto", "rigfit_proto.pose", "rigfit_proto.registration", "rigfit_proto.messages",
                 "rigfit_proto.protocol", "rigfit_proto.framing", "rigfit_proto.errors",
-                "rigfit_trainer", "rigfit_api", "rigfit_api.cli")
+                "rigfit_proto.client", "rigfit_proto.bundle", "rigfit_proto.curve",
+                "rigfit_trainer", "rigfit_trainer.fit", "rigfit_trainer.cli_fit", "rigfit_trainer.local_pool",
+                "rigfit_trainer.options", "rigfit_trainer.frames", "rigfit_trainer.params",
+                "rigfit_trainer.methods.approximator", "rigfit_trainer.methods.cmaes",
+                "rigfit_api", "rigfit_api.cli")
     assert got["bpy"] is False
     assert got["fit_rc"] != 0
     assert got["renderer_mods"] == [], "rigfit_api.cli imported renderer modules before a verb needed them"
@@ -54,7 +58,8 @@ def test_each_light_package_alone(module):
 
 
 PURE_RENDERER = ["rigfit_renderer", "rigfit_renderer.naming", "rigfit_renderer.search_space",
-                 "rigfit_renderer.geometry", "rigfit_renderer.errors", "rigfit_renderer.worker"]
+                 "rigfit_renderer.geometry", "rigfit_renderer.errors", "rigfit_renderer.worker",
+                 "rigfit_renderer.broker", "rigfit_renderer.rig_cache"]
 
 
 def test_renderer_pure_parts_do_not_import_bpy():

@@ -94,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fps", type=float, metavar="F", help="frames per second (default: the video's, else 24)")
     f.add_argument("--start-frame", type=int, default=0, metavar="K")
     f.add_argument("--options", metavar="JSON", help='job options, e.g. {"budget": {"renders": 300}}')
+    f.add_argument("--preview", metavar="SHEET.png", help="also write target | fit | difference per frame")
 
     b = add("broker", "the render broker between clients and render workers")
     b.add_argument("--bind", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
@@ -143,7 +144,7 @@ def _run(args: argparse.Namespace) -> int:
 
         return run_fit(args.rig, args.frames, args.out, method=args.method, options=args.options,
                        workers=args.workers, broker=args.broker, curve_dir=args.curve_dir, fps=args.fps,
-                       start_frame=args.start_frame)
+                       start_frame=args.start_frame, preview=args.preview)
     if args.command == "broker":
         import signal
         import threading

@@ -65,7 +65,7 @@ def _print_frame(total: int | None):
 
 def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None, options: str | None = None,
             workers: int = 2, broker: str | None = None, curve_dir: str | None = None, fps: float | None = None,
-            start_frame: int = 0) -> int:
+            start_frame: int = 0, preview: str | None = None) -> int:
     out_path = Path(out)
     if out_path.suffix.lower() not in OUT_EXT:
         raise RigfitError(f"--out {out_path.name}: the animation is written as one of {', '.join(OUT_EXT)}")
@@ -89,8 +89,12 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
             local = stack.enter_context(LocalPool(workers=workers))
             pool = stack.enter_context(local.client())
         outcome = fit_frames(reg_dir, items, opts, pool, fps=video_fps or fps or 24.0, start_frame=start_frame,
-                             on_frame=_print_frame(len(items)))
+                             on_frame=_print_frame(len(items)), keep_previews=bool(preview))
         _write(outcome, reg_dir, out_path)
+        if preview:
+            from .preview import write_sheet
+
+            write_sheet(preview, [(r.source, *r.preview) for r in outcome.reports])
     print(str(out_path))
     for source, why in outcome.failed:
         print(f"rigfit: frame not fitted: {source}: {why}", file=sys.stderr)

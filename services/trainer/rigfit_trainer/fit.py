@@ -67,7 +67,10 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
         return [img for batch in pool.render_batches(rig, chunks) for img in batch]
 
-    method = load_method(options.method, options.method_options)
+    method_options = dict(options.method_options)
+    if options.method == "approximator":  # controls in impact-tree order: parents before children
+        method_options.setdefault("impact_tree", reg.impact_tree)
+    method = load_method(options.method, method_options)
     (neutral_img,) = render([space.neutral()])
     out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
            "fps": fps, "start_frame": start_frame, "frames": [],

@@ -1,0 +1,158 @@
+"""The thesis's "approximator" (section 3.4): a coordinate-wise interval-halving search, the classical baseline.
+
+    Method(passes=2, start_interval=1.0, min_step=1/64, impact_tree=reg.impact_tree).fit(target, space, render, budget)
+
+For each control, in impact-tree order (parents before children: a depth-first walk of `impact_tree`;
+controls the tree does not name follow in the space's order), and each of its 6 axes that is free, in the
+unit range: the interval of width w (first `start_interval`) is centred on the axis's current value; its
+minimum, centre and maximum (clipped to [0, 1]) are rendered in ONE batch and compared with the prepared
+target (`imaging.prepare` + `imaging.pixel_loss`); the best becomes the new centre and w halves, until
+w < `min_step`. Then the next axis / control. `passes` repeats the whole walk, pass p starting from
+`start_interval * pass_shrink**p`.
+
+Contract (see base.py): returns Tracker.result(...) with the best parameters seen (never worse than `init`,
+which is rendered first); stops with "budget" / "stopped" when the Tracker says so, else "converged". A batch
+is cut to the renders left, so the renders budget is never exceeded. Locked axes (space.free False) keep
+init's values. One iteration = one rendered batch. Progress is reported once per control.
+
+Renders are deterministic, so by default (`reuse_centre=True`) the centre, whose loss is already known (it is
+the current point), is not rendered again: a batch holds the 2 (or, at a bound, 1) new candidates. Set
+`reuse_centre=False` for the literal 3-render batches.
+
+Limits: axes are searched one at a time (no coupled moves, e.g. jaw rotation vs. jaw location), the result of
+an axis is final within a pass, and the grid (min / centre / max of a halving interval) can miss a narrow
+optimum between its points; it never extrapolates (thesis: "unable to extrapolate").
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from rigfit_trainer.imaging import pixel_loss, prepare
+from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from rigfit_trainer.params import ControlSpace
+
+DEFAULTS = {
+    "passes": 2,  # walks over all controls
+    "start_interval": 1.0,  # interval width of the first pass, in the unit range (1.0 = the whole range)
+    "min_step": 1.0 / 64,  # an axis stops when its interval is below this width
+    "pass_shrink": 0.5,  # pass p starts with start_interval * pass_shrink**p
+    "reuse_centre": True,  # do not re-render the centre (its loss is known)
+    "impact_tree": None,  # ImpactNode, its dict, a Registration, or None (the space's order)
+}
+
+
+def check_options(options: dict, defaults: dict) -> dict:
+    """`defaults` updated by `options`; raises ValueError("unknown option ...") for a name not in defaults."""
+    unknown = sorted(set(options) - set(defaults))
+    if unknown:
+        raise ValueError(f"unknown option {', '.join(unknown)} (known: {', '.join(sorted(defaults))})")
+    return {**defaults, **options}
+
+
+def score(tracker: Tracker, goal: np.ndarray, us: list[np.ndarray]) -> list[float]:
+    """Render `us` in one batch (cut to the renders left in the budget), return their pixel losses against
+    the prepared `goal` and offer each to the tracker. May return fewer losses than `us` (budget)."""
+    left = tracker.left()
+    if left is not None:
+        us = us[:max(left, 0)]
+    if not us:
+        return []
+    imgs = tracker.render(us)
+    if len(imgs) != len(us):
+        raise RuntimeError(f"render returned {len(imgs)} images for {len(us)} poses")
+    losses = []
+    for u, img in zip(us, imgs):
+        p = prepare(img)
+        if p.shape != goal.shape:
+            raise ValueError(f"render is {img.shape[1]}x{img.shape[0]} but the target is "
+                             f"{goal.shape[1]}x{goal.shape[0]}: resample the target to the registration's resolution")
+        loss = pixel_loss(p, goal)
+        tracker.offer(u, loss)
+        losses.append(loss)
+    return losses
+
+
+def start_point(space: ControlSpace, init: np.ndarray | None) -> np.ndarray:
+    """(C, 6) float copy of init (default space.neutral()), free axes clipped to [0, 1]."""
+    u = space.neutral() if init is None else np.array(init, np.float64).reshape(space.shape)
+    return np.where(space.free, np.clip(u, 0.0, 1.0), u)
+
+
+def impact_order(names: list[str], tree) -> list[int]:
+    """Indices into `names`, parents before children: a depth-first (pre-order) walk of the impact tree
+    (ImpactNode, its dict, a Registration or None); names the tree lacks follow in their own order."""
+    if tree is not None and hasattr(tree, "impact_tree"):  # a Registration
+        tree = tree.impact_tree
+    if tree is not None and hasattr(tree, "model_dump"):
+        tree = tree.model_dump()
+    index = {n: i for i, n in enumerate(names)}
+    order: list[int] = []
+    stack = [tree] if tree else []
+    while stack:
+        node = stack.pop()
+        i = index.get(node.get("name"))
+        if i is not None and i not in order:
+            order.append(i)
+        stack.extend(reversed(node.get("children") or []))
+    return order + [i for i in range(len(names)) if i not in order]
+
+
+class Method:
+    """The approximator (module docstring). Options: see DEFAULTS; unknown ones raise ValueError."""
+
+    name = "approximator"
+
+    def __init__(self, **options):
+        self.options = check_options(options, DEFAULTS)
+        o = self.options
+        if int(o["passes"]) != o["passes"] or o["passes"] < 1:
+            raise ValueError(f"passes must be a positive integer, got {o['passes']!r}")
+        if not 0 < o["start_interval"] <= 1:
+            raise ValueError(f"start_interval must be in (0, 1], got {o['start_interval']!r}")
+        if not 0 < o["min_step"] <= 1:
+            raise ValueError(f"min_step must be in (0, 1], got {o['min_step']!r}")
+        if not 0 < o["pass_shrink"] <= 1:
+            raise ValueError(f"pass_shrink must be in (0, 1], got {o['pass_shrink']!r}")
+
+    def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
+            init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
+            stop: threading.Event | None = None) -> FitResult:
+        o = self.options
+        goal = prepare(target)
+        tracker = Tracker(render, budget, stop, progress)
+        u = start_point(space, init)
+        if (why := tracker.exhausted()) is not None:
+            return tracker.result(why)
+        (loss,) = score(tracker, goal, [u])
+        tracker.iterations += 1
+        order = impact_order(space.names, o["impact_tree"])
+        for p in range(int(o["passes"])):
+            w0 = o["start_interval"] * o["pass_shrink"] ** p
+            for c in order:
+                for a in np.flatnonzero(space.free[c]):
+                    w = w0
+                    while w >= o["min_step"]:
+                        if (why := tracker.exhausted()) is not None:
+                            return tracker.result(why)
+                        centre = u[c, a]
+                        points = [float(np.clip(centre - w / 2, 0, 1)), centre, float(np.clip(centre + w / 2, 0, 1))]
+                        points = list(dict.fromkeys(points))  # a bound clips a candidate onto the centre
+                        if o["reuse_centre"]:
+                            points.remove(centre)
+                        cands = []
+                        for v in points:
+                            uc = u.copy()
+                            uc[c, a] = v
+                            cands.append(uc)
+                        losses = score(tracker, goal, cands)
+                        tracker.iterations += 1
+                        for v, lv in zip(points, losses):
+                            if lv < loss or (v == centre and lv <= loss):  # ties keep the centre
+                                loss, u[c, a] = lv, v
+                        w /= 2
+                tracker.report(pixel=loss)
+        return tracker.result("converged")
