@@ -86,7 +86,12 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         source, target = item
         t0 = time.monotonic()
         try:
-            result = method.fit(target, space, render, options.to_budget(), init=u_prev, progress=on_progress,
+            init = u_prev
+            if n and not np.array_equal(u_prev, space.neutral()):  # warm start, unless neutral is closer
+                prev_img = render([u_prev])[0]
+                if pixel_loss(prepare(prev_img), prepare(target)) > pixel_loss(prepare(neutral_img), prepare(target)):
+                    init = space.neutral()
+            result = method.fit(target, space, render, options.to_budget(), init=init, progress=on_progress,
                                 stop=stop)
         except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others
             outcome.failed.append((source, f"{type(e).__name__}: {e}"))
