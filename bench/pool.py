@@ -115,7 +115,8 @@ def part1(args, tmp: Path) -> list[dict]:
         raise RuntimeError(f"register failed: {(tmp / 'register.log').read_text(errors='replace')[-1500:]}")
     regj = json.loads((reg / "registration.json").read_text())
     w, h = regj["camera"]["resolution"]
-    neutral = {c["name"]: ([0.0] * 3, [1.0, 0.0, 0.0, 0.0]) for c in regj["facial_controls"]}  # identity channels
+    neutral = {c["name"]: (n["location"], n["rotation_quaternion"]) if (n := c.get("neutral")) else  # recorded,
+               ([0.0] * 3, [1.0, 0.0, 0.0, 0.0]) for c in regj["facial_controls"]}  # else the sample's identity
     rng = np.random.default_rng(args.seed)
     fresh = lambda m: [[random_pose(rng, regj, neutral) for _ in range(BATCH)] for _ in range(m)]  # noqa: E731
     n_lat, n_thr = (3, 6) if args.quick else (20, 40)
@@ -256,7 +257,8 @@ def table1(rows) -> None:
 
 def bottleneck(r) -> str:
     if r["machine_cpu"] >= 85 * (os.cpu_count() or 1):
-        return f"all CPUs busy (machine {r['machine_cpu']:.0f} %)"
+        others = r["machine_cpu"] - r["broker_cpu"] - r["client_cpu"] - r["fakes_cpu"]
+        return f"all CPUs busy (machine {r['machine_cpu']:.0f} %, other processes {max(0, others):.0f} %)"
     busiest = max(("broker", "client", "fakes"), key=lambda k: r[f"{k}_cpu"])
     return f"{busiest} ({r[busiest + '_cpu']:.0f} %)" if r[f"{busiest}_cpu"] >= 85 else "latency (1 batch per worker)"
 

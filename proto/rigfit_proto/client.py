@@ -49,7 +49,8 @@ class RenderPool:
         if security is not None:
             security.apply(self._sock)
         self._sock.connect(address)
-        self._ids = (f"{os.getpid()}-{uuid.uuid4().hex[:8]}-{i}" for i in itertools.count())
+        prefix = f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._ids = (f"{prefix}-{i}" for i in itertools.count())
         self._bundles: dict[str, tuple[bytes, str]] = {}  # rig id -> (archive, folder)
 
     def close(self) -> None:
@@ -129,12 +130,14 @@ class RenderPool:
                 msg = RenderRequest(request_id=next(self._ids), rig=rig, poses=list(batches[i]))
                 live[msg.request_id] = [i, framing.encode(msg), 0, 0.0]
                 self._send_batch(live[msg.request_id])
-            next_deadline = min([e[3] for rid, e in live.items() if all(rid != w[1] for w in waiting)] +
-                                [w[0] for w in waiting] + [now + self.timeout_s])
+            held = {w[1] for w in waiting}
+            next_deadline = min(min((e[3] for rid, e in live.items() if rid not in held), default=now + self.timeout_s),
+                                min((w[0] for w in waiting), default=now + self.timeout_s))
             got = self._recv(max(0.001, next_deadline - time.monotonic()))
             if got is None:
+                held = {w[1] for w in waiting}
                 for rid, entry in live.items():
-                    if entry[3] <= time.monotonic() and all(rid != w[1] for w in waiting):
+                    if entry[3] <= time.monotonic() and rid not in held:
                         if entry[2] > self.retries:
                             raise RenderPoolError("timeout", f"batch {entry[0]} got no answer in {entry[2]} "
                                                              f"tries of {self.timeout_s:.1f} s", entry[0])

@@ -99,7 +99,7 @@ class Broker:
 def ctx():
     context = zmq.Context()
     yield context
-    context.term()  # hangs only if a socket was left open: every test closes its own
+    context.destroy(linger=0)  # never hangs, even when a failed test left a socket open
 
 
 @pytest.fixture
@@ -221,13 +221,13 @@ def test_silent_broker_is_reconnected_with_ready(ctx, broker):
     with running_worker(broker.address, ctx, heartbeat_s=0.05, liveness=3):
         first, _, _ = broker.recv_type(Ready)
         # Same ROUTER, just silent: a new socket (a new routing id) says READY again.
-        second, _, _ = broker.recv_type(Ready)
+        second, _, _ = broker.recv_type(Ready, timeout_s=5.0)
         assert second != first
         # Broker restarted: a new ROUTER on the same address gets READY too.
         broker.close()
         restarted = Broker(ctx, broker.address)
         try:
-            rid, ready, _ = restarted.recv_type(Ready)
+            rid, ready, _ = restarted.recv_type(Ready, timeout_s=8.0)  # after up to 32x backoff under load
             assert ready.worker_id == "w-test"
             restarted.send(rid, _request("after-restart", Pose()))
             _, reply, _ = restarted.recv_type(RenderReply)

@@ -36,7 +36,7 @@ POISON_DEATHS = 2
 MAX_BUNDLE = 4 << 30
 
 
-@dataclass
+@dataclass(eq=False)  # identity: a queue lookup must not compare fields
 class Task:
     client: bytes
     request_id: str
@@ -207,7 +207,7 @@ class Broker:
             return
         if self.pending.pop((task.client, task.request_id), None) is None:
             return  # already answered (a late reply from a worker declared dead)
-        queue = self.queues.get(task.client)
+        queue = self.queues.get(task.client) if worker is None else None  # only an orphan's task may be queued
         if queue and task in queue:
             queue.remove(task)
         self.stats[raw["type"]] += 1
