@@ -70,10 +70,12 @@ class Ready(_Header):
 
 
 class Heartbeat(_Header):
-    """Both ways, when idle: I am alive. worker_id is the sender's (the broker sends its own name)."""
+    """Both ways: I am alive. worker_id is the sender's (the broker sends its own name). A worker about to
+    block (loading a rig) sends grace_s: the broker then waits that long before presuming it dead."""
 
     type: Literal[HEARTBEAT] = HEARTBEAT
     worker_id: Id
+    grace_s: Annotated[float, Field(ge=0, le=600)] | None = None
 
 
 class RenderRequest(_Header):

@@ -65,8 +65,16 @@ class Broker:
         if address is None:
             port = self.router.bind_to_random_port("tcp://127.0.0.1")
             address = f"tcp://127.0.0.1:{port}"
-        else:
-            self.router.bind(address)
+        else:  # rebinding an address just closed: ZeroMQ releases it asynchronously
+            deadline = time.monotonic() + 5
+            while True:
+                try:
+                    self.router.bind(address)
+                    break
+                except zmq.ZMQError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.05)
         self.address = address
 
     def recv(self, timeout_s: float = TIMEOUT_S):

@@ -186,6 +186,10 @@ class Broker:
     def _on_heartbeat(self, rid, worker, raw, frames) -> None:
         if worker is None:  # from before a broker restart, or declared dead: make it announce itself
             self._send(rid, Disconnect(reason="unknown worker: send READY"))
+            return
+        grace = raw.get("grace_s")
+        if isinstance(grace, (int, float)) and 0 < grace <= 600:  # it is about to block (loading a rig)
+            worker.expires_at = max(worker.expires_at, time.monotonic() + grace)
 
     def _on_disconnect(self, rid, worker, raw, frames) -> None:
         if worker is not None:

@@ -45,6 +45,7 @@ from .rig_cache import RigCache
 log = logging.getLogger("rigfit.renderer.worker")
 
 BACKOFF_MAX = 32    # reconnect delay is at most BACKOFF_MAX * heartbeat_s
+LOAD_GRACE_S = 60.0  # announced before loading a rig (Blender blocks: no heartbeats meanwhile)
 POLL_MAX_S = 0.1    # how often an idle worker looks at stop_event
 
 
@@ -155,6 +156,8 @@ class Worker:
                                 f"a worker does not accept {header.type} messages")
         try:
             folder = self.cache.locate(header.rig.sha256, header.rig.path) or self._fetch(header.rig.sha256)
+            if self.engine.current() != header.rig.sha256:
+                self._send(Heartbeat(worker_id=self.worker_id, grace_s=LOAD_GRACE_S))
             images = list(self.engine.render(folder, header.rig.sha256, list(header.poses), tick=self.tick))
             if len(images) != len(header.poses):
                 raise RuntimeError(f"engine returned {len(images)} images for {len(header.poses)} poses")
