@@ -18,8 +18,8 @@ from targets import damage  # noqa: E402
 
 EXPRESSIONS = {
     "01_jaw_open": {"jaw": {"rotation_quaternion": [0.9914, 0.1305, 0, 0]}},
-    "02_smile": {"lip_corner.L": {"location": [0.004, 0, 0.006]}, "lip_corner.R": {"location": [-0.004, 0, 0.006]}},
-    "03_brows_up_blink": {"brow_inner.L": {"location": [0, 0, 0.006]}, "brow_inner.R": {"location": [0, 0, 0.006]},
+    "02_lip_corners": {"lip_corner.L": {"location": [0.004, 0, 0.006]}, "lip_corner.R": {"location": [-0.004, 0, 0.006]}},
+    "03_brows_and_lids": {"brow_inner.L": {"location": [0, 0, 0.006]}, "brow_inner.R": {"location": [0, 0, 0.006]},
                           "lid.T.L": {"rotation_quaternion": [0.9659, 0.2588, 0, 0]},
                           "lid.T.R": {"rotation_quaternion": [0.9659, 0.2588, 0, 0]}},
 }
