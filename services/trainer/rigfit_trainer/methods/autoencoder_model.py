@@ -39,13 +39,13 @@ as the image doubles, with base width `base` = 16):
   whole decoder invariant to the scale of its input (F(a*t) == F(t) for a > 0); the first layer instead
   has a bias and only a ReLU, which keeps the image a function of t's magnitude.
 
+Decoder.forward(t, base) is the `residual` extension of the method (not the thesis): base + 2 (y - 1/2).
+
 `width` scales every channel count of both networks (stem, growth rate, decoder base; at least 1 each);
 1.0 is the faithful default, smaller is faster.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn as nn
@@ -68,7 +68,8 @@ class DenseLayer(nn.Module):
     def __init__(self, c_in: int, growth: int, bn_size: int = BN_SIZE):
         super().__init__()
         self.norm1, self.conv1 = nn.BatchNorm2d(c_in), nn.Conv2d(c_in, bn_size * growth, 1, 1, 0, bias=False)
-        self.norm2, self.conv2 = nn.BatchNorm2d(bn_size * growth), nn.Conv2d(bn_size * growth, growth, 3, 1, 1, bias=False)
+        self.norm2 = nn.BatchNorm2d(bn_size * growth)
+        self.conv2 = nn.Conv2d(bn_size * growth, growth, 3, 1, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.conv1(F.relu(self.norm1(x)))  # (B, bn_size*k, H, W)
@@ -164,9 +165,18 @@ class Decoder(nn.Module):
         self.net = nn.Sequential(*layers)
         self.n_in, self.channels = chans[0], chans
 
-    def forward(self, t: torch.Tensor) -> torch.Tensor:
+    def make_residual(self) -> None:
+        """Zero the last layer so that forward(t, base) starts out as exactly `base` (an extension)."""
+        with torch.no_grad():
+            self.net[-1].weight.zero_()
+            self.net[-1].bias.zero_()
+
+    def forward(self, t: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
+        """t (B, C*6) -> (B, 1, 256, 256): sigmoid(net(t)); with base (1, 1, 256, 256) the residual form
+        base + 2 * (sigmoid(net(t)) - 0.5) (NOT the thesis: it learns changes from a known render)."""
         x = t.reshape(t.shape[0], self.n_in, 1, 1)  # (B, C*6, 1, 1)
-        return torch.sigmoid(self.net(x))  # (B, 1, 256, 256)
+        y = torch.sigmoid(self.net(x))  # (B, 1, 256, 256)
+        return y if base is None else base + 2 * (y - 0.5)
 
 
 def encoder_loss(T: torch.Tensor, Fi: torch.Tensor, R: torch.Tensor, t1: torch.Tensor, t2: torch.Tensor,
@@ -183,17 +193,12 @@ def encoder_loss(T: torch.Tensor, Fi: torch.Tensor, R: torch.Tensor, t1: torch.T
     step = (t1 - t2).abs().sum(1)  # (B,)
     penalty = (z2.abs() - z_max).clamp(min=0).sum(1) if z2 is not None else torch.zeros_like(step)  # (B,)
     loss = (image ** 2 + step + penalty).sum()
-    return loss, {"image": float(image.sum()), "step": float(step.sum()), "penalty": float(penalty.sum())}
+    with torch.no_grad():
+        parts = {"image": float(image.sum()), "step": float(step.sum()), "penalty": float(penalty.sum())}
+    return loss, parts
 
 
 def decoder_loss(Fi: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """Thesis eq. 22-23: sum (2 (F - R))^2 over pixels (and the batch). Fi, R: (B, 1, H, W)."""
     return ((2 * (Fi - R)) ** 2).sum()
 
-
-def count_parameters(m: nn.Module) -> int:
-    return sum(p.numel() for p in m.parameters())
-
-
-def logit(u: float) -> float:
-    return math.log(u / (1 - u))
