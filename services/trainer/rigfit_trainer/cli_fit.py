@@ -18,9 +18,10 @@ from pathlib import Path
 from rigfit_proto.errors import RigfitError
 from rigfit_proto.registration import FILENAME, Registration
 
-from .fit import FitOutcome, FrameReport, fit_frames
+from .fit import FitOutcome, fit_frames
 from .frames import read_frames
 from .options import parse_options
+from .progress_bar import ProgressBar
 
 OUT_EXT = (".json", ".fbx", ".bvh", ".glb", ".gltf", ".blend")
 
@@ -54,15 +55,6 @@ def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
             raise RigfitError(f"export to {out.name} failed: {msg}")
 
 
-def _print_frame(total: int | None):
-    def show(r: FrameReport) -> None:
-        of = f"/{total}" if total else ""
-        gain = 1 - r.loss / r.neutral_loss if r.neutral_loss > 0 else 0.0
-        print(f"frame {r.n + 1}{of}  {r.source}  loss {r.loss:.5f} (neutral {r.neutral_loss:.5f}, "
-              f"{100 * gain:.0f}% lower)  {r.renders} renders  {r.seconds:.1f} s", file=sys.stderr, flush=True)
-    return show
-
-
 def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None, options: str | None = None,
             workers: int = 2, broker: str | None = None, curve_dir: str | None = None, fps: float | None = None,
             start_frame: int = 0, preview: str | None = None) -> int:
@@ -88,8 +80,12 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
 
             local = stack.enter_context(LocalPool(workers=workers))
             pool = stack.enter_context(local.client())
-        outcome = fit_frames(reg_dir, items, opts, pool, fps=video_fps or fps or 24.0, start_frame=start_frame,
-                             on_frame=_print_frame(len(items)), keep_previews=bool(preview))
+        bar = ProgressBar(len(items), opts.to_budget().renders)
+        try:
+            outcome = fit_frames(reg_dir, items, opts, pool, fps=video_fps or fps or 24.0, start_frame=start_frame,
+                                 on_frame=bar.frame, on_progress=bar.progress, keep_previews=bool(preview))
+        finally:
+            bar.close()
         _write(outcome, reg_dir, out_path)
         if preview:
             from .preview import write_sheet
