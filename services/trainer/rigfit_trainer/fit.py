@@ -35,6 +35,18 @@ def load_method(name: str, options: dict):
     return module.Method(**options)
 
 
+def start_point(space: ControlSpace, render, target: np.ndarray, prev: np.ndarray | None,
+                neutral_img: np.ndarray) -> np.ndarray:
+    """Where a frame's fit starts: the previous frame's fit `prev` (a warm start), unless it is None, neutral,
+    or its render is further from `target` than the neutral render is (then neutral). One render at most."""
+    if prev is None or np.array_equal(prev, space.neutral()):
+        return space.neutral()
+    goal = prepare(target)
+    if pixel_loss(prepare(render([prev])[0]), goal) > pixel_loss(prepare(neutral_img), goal):
+        return space.neutral()
+    return prev
+
+
 @dataclass
 class FrameReport:
     n: int
@@ -86,11 +98,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         source, target = item
         t0 = time.monotonic()
         try:
-            init = u_prev
-            if n and not np.array_equal(u_prev, space.neutral()):  # warm start, unless neutral is closer
-                prev_img = render([u_prev])[0]
-                if pixel_loss(prepare(prev_img), prepare(target)) > pixel_loss(prepare(neutral_img), prepare(target)):
-                    init = space.neutral()
+            init = start_point(space, render, target, u_prev if n else None, neutral_img)
             result = method.fit(target, space, render, options.to_budget(), init=init, progress=on_progress,
                                 stop=stop)
         except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others

@@ -25,6 +25,17 @@ def euler_xyz_to_quat(deg: np.ndarray) -> np.ndarray:
                      cx * sy * cz + sx * cy * sz, cx * cy * sz - sx * sy * cz], axis=-1)
 
 
+def quat_to_euler_xyz(q: np.ndarray) -> np.ndarray:
+    """(..., 4) w-first quaternions -> (..., 3) Euler XYZ degrees (inverse of euler_xyz_to_quat for |y| < 90)."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    r20 = 2 * (x * z - w * y)
+    r21, r22 = 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    r10, r00 = 2 * (x * y + w * z), 1 - 2 * (y * y + z * z)
+    return np.degrees(np.stack([np.arctan2(r21, r22), np.arcsin(np.clip(-r20, -1, 1)), np.arctan2(r10, r00)], axis=-1))
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (..., 4) w-first quaternions."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -83,6 +94,26 @@ class ControlSpace:
         rot /= np.linalg.norm(rot, axis=1, keepdims=True)
         return Pose(bones={n: BoneChannels(location=tuple(map(float, loc[i])), rotation_quaternion=tuple(map(float, rot[i])))
                            for i, n in enumerate(self.names)})
+
+    def from_pose(self, bones: dict, expressiveness: float = 1.0) -> np.ndarray:
+        """u (C, 6) of absolute channels {bone: {"location", "rotation_quaternion"}} (an animation frame's
+        `bones`, made with `expressiveness`): the inverse of to_pose, clipped to [0, 1]; bones missing from
+        `bones` and locked axes stay neutral."""
+        u = self.neutral()
+        scale = expressiveness if expressiveness > 0 else 1.0
+        for i, name in enumerate(self.names):
+            ch = bones.get(name)
+            if not ch:
+                continue
+            d = np.zeros(6)
+            if ch.get("location") is not None:
+                d[:3] = np.asarray(ch["location"], np.float64) - self.neutral_loc[i]
+            if ch.get("rotation_quaternion") is not None:
+                q0 = self.neutral_rot[i] * np.array([1.0, -1.0, -1.0, -1.0])  # inverse of a unit quaternion
+                d[3:] = quat_to_euler_xyz(quat_mul(q0, np.asarray(ch["rotation_quaternion"], np.float64)))
+            span = np.where(self.free[i], self.hi[i] - self.lo[i], 1.0)
+            u[i] = np.where(self.free[i], (d / scale - self.lo[i]) / span, u[i])
+        return np.clip(u, 0.0, 1.0)
 
     def to_poses(self, us) -> list[Pose]:
         return [self.to_pose(u) for u in us]

@@ -1,0 +1,220 @@
+"""The trainer service: claims frames from the job store, fits them against the render pool, writes results.
+
+    run_trainer(store, pool, data, worker_id="host:pid", lease_s=30.0, stop=event)
+
+`store` is anything with the work-queue half of the job store (rigfit_api.store.Store; docs/gateway.md):
+claim(worker, lease_s) -> Claim | None, renew(claim, lease_s) -> bool, complete(claim, result, loss, seconds)
+-> bool, fail(claim, error), release(claim). This package never imports rigfit_api: the CLI wires them.
+`pool` is a rigfit_proto.client.RenderPool (or LocalPool's client) reaching the render workers; `data` the
+data directory that the claim's relative paths (frame_path, reg_path) point into.
+
+Per claimed frame: the registration and the job's options are loaded (cached per rig), the frame PNG is read,
+the fit starts from frame n-1's fitted pose when the store has it (else neutral; neutral also when it is
+closer), runs the job's method within its budget, writes the preview sheet (target | fit | difference) to
+DATA/jobs/<job>/previews/<n>.png and then the result, once. Meanwhile a keeper thread renews the lease every
+lease_s / 3; if renewal fails (the job was cancelled, or the lease was lost to another trainer) the fit is
+stopped and its result discarded. On `stop` (SIGTERM, Ctrl-C) the in-flight frame is released, i.e. requeued.
+
+Errors: a frame that can never be fitted (unreadable image, bad options, a registration that no longer loads,
+a pool refusing the rig) is failed with the reason; anything else (the pool timing out, a broker restart) is
+released after a back-off, so another try (maybe on another trainer) picks it up. A trainer that dies outright
+leaves its lease to expire; the store hands the frame out again and fails it after its third death.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rigfit_proto.errors import RigfitError
+from rigfit_proto.protocol import MAX_POSES
+from rigfit_proto.registration import Registration
+
+from .fit import load_method, start_point
+from .options import OptionError, parse_options
+from .params import ControlSpace
+
+log = logging.getLogger("rigfit.trainer")
+
+RETRY_BACKOFF_S = 2.0
+
+
+class FrameFailed(RigfitError):
+    """This frame cannot be fitted, whoever tries (the message says why)."""
+
+
+@dataclass
+class _Rig:
+    reg: Registration
+    handle: object  # the pool's rig handle (pool.add_rig)
+    neutral: dict  # bones tuple -> neutral render, per ControlSpace
+
+
+def _read_frame(path: Path) -> np.ndarray:
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FrameFailed(f"frame file {path.name} is missing or unreadable")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[:, :, ::-1])):
+        raise OSError(f"could not write {tmp}")
+    tmp.replace(path)
+
+
+class _LeaseKeeper(threading.Thread):
+    """Renews a claim every lease_s / 3 until closed; sets `halt` when the lease is lost or `stop` is set."""
+
+    def __init__(self, store, claim, lease_s: float, stop: threading.Event):
+        super().__init__(daemon=True, name="lease-keeper")
+        self.store, self.claim, self.lease_s, self.stop = store, claim, lease_s, stop
+        self.halt, self.lost, self._done = threading.Event(), False, threading.Event()
+
+    def run(self) -> None:
+        period = max(0.05, self.lease_s / 3)
+        while not self._done.wait(min(period, 0.25) if self.stop.is_set() else period):
+            if self.stop.is_set():
+                self.halt.set()
+                continue
+            try:
+                ok = self.store.renew(self.claim, self.lease_s)
+            except Exception:  # noqa: BLE001 - a store hiccup: try again next period, the lease has slack
+                log.warning("lease renewal failed for %s#%d; retrying", self.claim.job_id, self.claim.n, exc_info=True)
+                continue
+            if not ok:
+                self.lost = True
+                self.halt.set()
+
+    def close(self) -> None:
+        self._done.set()
+        self.join(timeout=5)
+
+
+class Trainer:
+    """One trainer's state: caches of registrations, pool rig handles and methods (per job options)."""
+
+    def __init__(self, store, pool, data: Path, worker_id: str, lease_s: float = 30.0):
+        self.store, self.pool, self.data, self.worker_id, self.lease_s = store, pool, Path(data), worker_id, lease_s
+        self._rigs: dict[str, _Rig] = {}
+        self.frames_done = 0
+
+    def _rig(self, reg_path: str) -> _Rig:
+        if reg_path not in self._rigs:
+            reg_dir = self.data / reg_path
+            try:
+                reg = Registration.load(reg_dir)
+            except Exception as e:  # noqa: BLE001 - any unloadable registration is this frame's (and job's) end
+                raise FrameFailed(f"the rig's registration does not load: {e}") from None
+            self._rigs[reg_path] = _Rig(reg, self.pool.add_rig(reg_dir), {})
+        return self._rigs[reg_path]
+
+    def fit(self, claim, halt: threading.Event) -> tuple[dict, float, np.ndarray, np.ndarray]:
+        """Fit one claimed frame -> (result frame dict, loss, target, fit render). Raises FrameFailed."""
+        try:
+            opts = parse_options(claim.options)
+        except OptionError as e:
+            raise FrameFailed(f"job options: {e.message}") from None
+        rig = self._rig(claim.reg_path)
+        try:
+            space = ControlSpace(rig.reg, opts.bones)
+        except ValueError as e:
+            raise FrameFailed(str(e)) from None
+        target = _read_frame(self.data / claim.frame_path)
+        if target.shape[:2] != tuple(rig.reg.camera.resolution)[::-1]:
+            raise FrameFailed(f"frame is {target.shape[1]}x{target.shape[0]}, the rig renders "
+                              f"{rig.reg.camera.resolution[0]}x{rig.reg.camera.resolution[1]}")
+
+        def render(us: list[np.ndarray]) -> list[np.ndarray]:
+            poses = space.to_poses(us)
+            chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
+            return [img for batch in self.pool.render_batches(rig.handle, chunks) for img in batch]
+
+        key = tuple(space.names)
+        if key not in rig.neutral:
+            rig.neutral[key] = render([space.neutral()])[0]
+        prev = None
+        if claim.prev_result and claim.prev_result.get("bones"):
+            prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness)
+        init = start_point(space, render, target, prev, rig.neutral[key])
+        method_options = dict(opts.method_options)
+        if opts.method == "approximator":
+            method_options.setdefault("impact_tree", rig.reg.impact_tree)
+        try:
+            method = load_method(opts.method, method_options)
+        except (ValueError, TypeError) as e:
+            raise FrameFailed(f"method {opts.method}: {e}") from None
+        res = method.fit(target, space, render, opts.to_budget(), init=init, stop=halt)
+        pose = space.to_pose(res.u, opts.expressiveness)
+        result = {"source": claim.source, "loss": res.loss, "confidence": None, "flags": [],
+                  "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()}, "shape_keys": {},
+                  "renders": res.renders, "stopped": res.stopped}
+        return result, res.loss, target, render([res.u])[0]
+
+    def step(self, stop: threading.Event) -> bool:
+        """Claim and process one frame; False when there was nothing to claim."""
+        claim = self.store.claim(self.worker_id, self.lease_s)
+        if claim is None:
+            return False
+        keeper = _LeaseKeeper(self.store, claim, self.lease_s, stop)
+        keeper.start()
+        t0 = time.monotonic()
+        try:
+            result, loss, target, fit_img = self.fit(claim, keeper.halt)
+        except FrameFailed as e:
+            keeper.close()
+            log.info("frame %s#%d failed: %s", claim.job_id, claim.n, e)
+            self.store.fail(claim, str(e))
+            return True
+        except Exception as e:  # noqa: BLE001 - transient (pool, broker): requeue for another try
+            keeper.close()
+            log.warning("frame %s#%d: %s: %s; requeued", claim.job_id, claim.n, type(e).__name__, e)
+            self.store.release(claim)
+            stop.wait(RETRY_BACKOFF_S)
+            return True
+        keeper.close()
+        if keeper.lost:
+            log.info("frame %s#%d: lease lost or job cancelled; result discarded", claim.job_id, claim.n)
+            return True
+        if stop.is_set():
+            self.store.release(claim)
+            log.info("frame %s#%d requeued (trainer stopping)", claim.job_id, claim.n)
+            return True
+        from .preview import sheet
+
+        _write_png(self.data / "jobs" / claim.job_id / "previews" / f"{claim.n}.png",
+                   sheet([(claim.source, target, fit_img)])[20:])  # without the label bar
+        seconds = time.monotonic() - t0
+        if self.store.complete(claim, result, loss, seconds):
+            self.frames_done += 1
+            log.info("frame %s#%d done: loss %.5f in %.1f s", claim.job_id, claim.n, loss, seconds)
+        else:
+            log.info("frame %s#%d: written by another trainer first; result discarded", claim.job_id, claim.n)
+        return True
+
+
+def run_trainer(store, pool, data: Path, worker_id: str, lease_s: float, stop: threading.Event,
+                idle_s: float = 0.5) -> Trainer:
+    """Claim and fit frames until `stop` is set (module docstring); returns the Trainer (for its counters)."""
+    trainer = Trainer(store, pool, data, worker_id, lease_s)
+    while not stop.is_set():
+        try:
+            worked = trainer.step(stop)
+        except Exception:  # noqa: BLE001 - the store unreachable: keep trying, a trainer outlives outages
+            log.exception("trainer step failed; retrying in %.0f s", RETRY_BACKOFF_S)
+            stop.wait(RETRY_BACKOFF_S)
+            continue
+        if not worked:
+            stop.wait(idle_s)
+    return trainer
