@@ -113,3 +113,131 @@ def registered(request, tmp_path_factory):
         return done[name]
 
     return get
+
+
+# ==== PostgreSQL and the job store (fixtures `postgres_url`, `store_url`) ================================
+# postgres_url (session): a real PostgreSQL server's URL. RIGFIT_TEST_POSTGRES wins (a server you run);
+# else a throwaway cluster is initdb'd from the installed binaries (/usr/lib/postgresql/*/bin, or initdb /
+# pg_ctl on PATH), run as the `postgres` user when we are root, on a free 127.0.0.1 port with its socket in
+# the temp dir, and stopped at the end. Neither available: FAIL under CI (env CI or RIGFIT_REQUIRE_POSTGRES),
+# else skip. store_url (function, parametrized "sqlite" / "postgres"): a fresh, empty database per test.
+
+import glob
+import shutil
+import socket
+import tempfile
+import time
+import uuid
+
+
+def _pg_bindir() -> Path | None:
+    for initdb in sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"),
+                         key=lambda p: [int(x) if x.isdigit() else 0 for x in Path(p).parts[-3].split(".")],
+                         reverse=True):
+        if (Path(initdb).parent / "pg_ctl").is_file():
+            return Path(initdb).parent
+    for name in ("pg_ctl", "initdb"):
+        found = shutil.which(name)
+        if found:
+            bindir = Path(os.path.realpath(found)).parent
+            if (bindir / "initdb").is_file() and (bindir / "pg_ctl").is_file():
+                return bindir
+    return None
+
+
+def _pg_missing(reason: str):
+    if os.environ.get("CI") or os.environ.get("RIGFIT_REQUIRE_POSTGRES"):
+        pytest.fail(f"PostgreSQL is required here (CI / RIGFIT_REQUIRE_POSTGRES) but {reason}")
+    pytest.skip(f"no PostgreSQL: {reason} (install postgresql or set RIGFIT_TEST_POSTGRES=postgresql://...)")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pg_admin(url: str, sql: str) -> None:
+    """Run one statement with autocommit (CREATE/DROP DATABASE) on the server of `url`."""
+    import psycopg
+    from sqlalchemy.engine import make_url
+    conninfo = make_url(url).set(drivername="postgresql", database="postgres").render_as_string(
+        hide_password=False)
+    with psycopg.connect(conninfo, autocommit=True, connect_timeout=10) as conn:
+        conn.execute(sql)
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    if os.environ.get("RIGFIT_TEST_POSTGRES"):
+        yield os.environ["RIGFIT_TEST_POSTGRES"]
+        return
+    bindir = _pg_bindir()
+    if bindir is None:
+        _pg_missing("no initdb/pg_ctl found (/usr/lib/postgresql/*/bin or PATH)")
+    prefix: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses root: run the cluster as `postgres`
+        import pwd
+        try:
+            pw = pwd.getpwnam("postgres")
+        except KeyError:
+            _pg_missing("running as root and there is no `postgres` user to run the server as")
+        prefix = ["runuser", "-u", "postgres", "--"]
+    # Not under pytest's tmp dir: that is private to root (0700), the server user could not enter it.
+    base = Path(tempfile.mkdtemp(prefix="rigfit-pg-"))
+    datadir, sockdir, log = base / "data", base / "sock", base / "server.log"
+    sockdir.mkdir()
+    if prefix:
+        os.chmod(base, 0o755)
+        for p in (base, sockdir):
+            os.chown(p, pw.pw_uid, pw.pw_gid)
+
+    def run(args, timeout=120):
+        return subprocess.run(prefix + [str(a) for a in args], capture_output=True, text=True, timeout=timeout)
+
+    proc = run([bindir / "initdb", "-D", datadir, "-U", "postgres", "-A", "trust", "-E", "UTF8",
+                "--locale=C", "--no-sync"])
+    if proc.returncode != 0:
+        shutil.rmtree(base, ignore_errors=True)
+        pytest.fail(f"initdb failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    port = None
+    for _ in range(3):  # the free port may be taken between probe and start: try another
+        port = _free_port()
+        opts = (f"-c listen_addresses=127.0.0.1 -p {port} -k {sockdir} -c fsync=off "
+                f"-c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
+        proc = run([bindir / "pg_ctl", "-D", datadir, "-l", log, "-o", opts, "-w", "-t", "60", "start"])
+        if proc.returncode == 0:
+            break
+    else:
+        tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
+        shutil.rmtree(base, ignore_errors=True)
+        pytest.fail(f"PostgreSQL did not start:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}\n{tail}")
+    url = f"postgresql://postgres@127.0.0.1:{port}/rigfit_test"
+    try:
+        _pg_admin(url, "CREATE DATABASE rigfit_test")
+        yield url
+    finally:
+        run([bindir / "pg_ctl", "-D", datadir, "-m", "fast", "-w", "-t", "60", "stop"])
+        shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def store_url(request, tmp_path):
+    """A fresh, empty store database: `sqlite:///TMP/store.db`, or a new uniquely named PostgreSQL database
+    (dropped after the test) on the `postgres_url` server."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'store.db'}"
+        return
+    from sqlalchemy.engine import make_url
+    server = request.getfixturevalue("postgres_url")
+    name = f"rigfit_t_{uuid.uuid4().hex[:12]}"
+    _pg_admin(server, f'CREATE DATABASE "{name}"')
+    try:
+        yield make_url(server).set(database=name).render_as_string(hide_password=False)
+    finally:
+        for attempt in range(3):
+            try:
+                _pg_admin(server, f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+                break
+            except Exception:  # noqa: BLE001 - best effort: the whole cluster goes at session end
+                time.sleep(0.2)

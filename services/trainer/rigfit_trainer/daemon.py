@@ -17,7 +17,8 @@ stopped and its result discarded. On `stop` (SIGTERM, Ctrl-C) the in-flight fram
 
 Errors: a frame that can never be fitted (unreadable image, bad options, a registration that no longer loads,
 a pool refusing the rig) is failed with the reason; anything else (the pool timing out, a broker restart) is
-released after a back-off, so another try (maybe on another trainer) picks it up. A trainer that dies outright
+released after a back-off, so another try (maybe on another trainer) picks it up; a trainer fails a frame
+after MAX_RETRIES such errors on it. A trainer that dies outright
 leaves its lease to expire; the store hands the frame out again and fails it after its third death.
 """
 
@@ -42,6 +43,7 @@ from .params import ControlSpace
 log = logging.getLogger("rigfit.trainer")
 
 RETRY_BACKOFF_S = 2.0
+MAX_RETRIES = 3  # unexpected errors on one frame before this trainer fails it (not an endless requeue loop)
 
 
 class FrameFailed(RigfitError):
@@ -108,6 +110,7 @@ class Trainer:
     def __init__(self, store, pool, data: Path, worker_id: str, lease_s: float = 30.0):
         self.store, self.pool, self.data, self.worker_id, self.lease_s = store, pool, Path(data), worker_id, lease_s
         self._rigs: dict[str, _Rig] = {}
+        self._retries: dict[tuple[str, int], int] = {}
         self.frames_done = 0
 
     def _rig(self, reg_path: str) -> _Rig:
@@ -179,7 +182,15 @@ class Trainer:
             return True
         except Exception as e:  # noqa: BLE001 - transient (pool, broker): requeue for another try
             keeper.close()
-            log.warning("frame %s#%d: %s: %s; requeued", claim.job_id, claim.n, type(e).__name__, e)
+            key = (claim.job_id, claim.n)
+            self._retries[key] = tries = self._retries.get(key, 0) + 1
+            why = f"{type(e).__name__}: {e}"
+            if tries >= MAX_RETRIES:
+                log.warning("frame %s#%d failed after %d tries: %s", claim.job_id, claim.n, tries, why)
+                self.store.fail(claim, f"failed {tries} times: {why}")
+                del self._retries[key]
+                return True
+            log.warning("frame %s#%d: %s; requeued (try %d of %d)", claim.job_id, claim.n, why, tries, MAX_RETRIES)
             self.store.release(claim)
             stop.wait(RETRY_BACKOFF_S)
             return True
