@@ -20,12 +20,12 @@ mods = sys.argv[1:]
 for m in mods:
     importlib.import_module(m)
 extra = {}
-if "rigfit_api.cli" in mods:  # building the parser and failing a planned verb must not pull bpy in either
+if "rigfit_api.cli" in mods:  # building the parser and failing a store verb must not pull bpy in either
     from rigfit_api import cli
     cli.build_parser()
-    import contextlib, io
-    with contextlib.redirect_stderr(io.StringIO()):
-        extra["fit_rc"] = cli.main(["up", "x"])
+    import contextlib, io, tempfile
+    with contextlib.redirect_stderr(io.StringIO()), tempfile.TemporaryDirectory() as tmp:
+        extra["fit_rc"] = cli.main(["keys", "revoke", "nobody", "--data", tmp])
 print("PROBE " + json.dumps({"bpy": "bpy" in sys.modules, **extra,
                              "renderer_mods": sorted(k for k in sys.modules if k.startswith("rigfit_renderer"))}))
 """
@@ -46,7 +46,8 @@ def test_proto_trainer_api_do_not_import_bpy():
                 "rigfit_trainer", "rigfit_trainer.fit", "rigfit_trainer.cli_fit", "rigfit_trainer.local_pool",
                 "rigfit_trainer.options", "rigfit_trainer.frames", "rigfit_trainer.params",
                 "rigfit_trainer.methods.approximator", "rigfit_trainer.methods.cmaes",
-                "rigfit_api", "rigfit_api.cli")
+                "rigfit_api", "rigfit_api.cli", "rigfit_api.keys_cli", "rigfit_api.serve",
+                "rigfit_api.trainer_cli", "rigfit_api.up")
     assert got["bpy"] is False
     assert got["fit_rc"] != 0
     assert got["renderer_mods"] == [], "rigfit_api.cli imported renderer modules before a verb needed them"

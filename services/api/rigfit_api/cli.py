@@ -18,14 +18,6 @@ from rigfit_proto.errors import RigfitError
 
 from . import __version__
 
-PLANNED = {
-    "up": "the whole local stack",
-    "keys": "API keys",
-    "trainer": "a trainer claiming frames",
-    "api": "the gateway",
-}
-
-
 class _Parser(argparse.ArgumentParser):
     """argparse with the CLI's error format: usage errors are one line on stderr too (exit 2)."""
 
@@ -106,9 +98,37 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("action", choices=["keygen"])
     c.add_argument("--out", required=True, metavar="DIR")
 
-    for name, help_ in PLANNED.items():
-        sp = add(name, f"{help_} (not in this version yet)")
-        sp.add_argument("rest", nargs=argparse.REMAINDER)
+    u = add("up", "the whole local stack (gateway, broker, trainer, N render workers) in the foreground")
+    u.add_argument("--host", default="127.0.0.1", metavar="H", help="where the gateway listens (default 127.0.0.1)")
+    u.add_argument("--port", type=int, default=8000, metavar="P", help="the gateway's port (default 8000)")
+    u.add_argument("--workers", type=int, default=2, metavar="N", help="render workers (default 2)")
+    u.add_argument("--data", default="rigfit-data", metavar="DIR",
+                   help="data directory with the SQLite store (default ./rigfit-data)")
+    u.add_argument("--lease-s", type=float, default=30.0, metavar="S",
+                   help="the trainer's frame lease: how soon a frame of a dead trainer is fitted again (default 30)")
+
+    k = add("keys", "API keys for the gateway: create NAME (prints the key once), list, revoke NAME")
+    k.add_argument("action", choices=["create", "list", "revoke"])
+    k.add_argument("name", nargs="?", metavar="NAME")
+    k.add_argument("--data", default="rigfit-data", metavar="DIR",
+                   help="data directory (default ./rigfit-data; its SQLite store unless --database)")
+    k.add_argument("--database", metavar="URL",
+                   help="e.g. postgresql://user:password@host/db (default: SQLite in DATA)")
+
+    t = add("trainer", "a trainer claiming frames from the job store")
+    t.add_argument("--broker", required=True, metavar="ADDR", help="the render broker, e.g. tcp://127.0.0.1:5555")
+    t.add_argument("--database", metavar="URL", help="the job store (default: SQLite in DATA)")
+    t.add_argument("--data", required=True, metavar="DIR", help="the data directory the gateway writes")
+    t.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
+    t.add_argument("--lease-s", type=float, default=30.0, metavar="S", help="frame lease (default 30)")
+
+    a = add("api", "the gateway (HTTP under /api/v1)")
+    a.add_argument("--host", default="127.0.0.1", metavar="H", help="default 127.0.0.1")
+    a.add_argument("--port", type=int, default=8000, metavar="P", help="default 8000")
+    a.add_argument("--broker", metavar="ADDR", help="the render broker (for the worker count of GET /health)")
+    a.add_argument("--database", metavar="URL", help="the job store (default: SQLite in DATA)")
+    a.add_argument("--data", required=True, metavar="DIR", help="the data directory (rigs, frames, exports)")
+    a.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
 
     for sp in sub.choices.values():
         _env(sp)
@@ -163,12 +183,34 @@ def _run(args: argparse.Namespace) -> int:
         for role, path in keygen(args.out).items():
             print(f"{role}: {path} (secret: {path}_secret)")
         return 0
+    if args.command == "keys":
+        from .keys_cli import run_keys
+
+        return run_keys(args.action, args.name, data=args.data, database=args.database)
+    if args.command == "trainer":
+        from .trainer_cli import run_trainer_cli
+
+        return run_trainer_cli(broker=args.broker, database=args.database, data=args.data,
+                               curve_dir=args.curve_dir, lease_s=args.lease_s)
+    if args.command == "api":
+        from .serve import run_api
+
+        return run_api(host=args.host, port=args.port, broker=args.broker, database=args.database,
+                       data=args.data, curve_dir=args.curve_dir)
+    if args.command == "up":
+        from .up import run_up
+
+        return run_up(host=args.host, port=args.port, workers=args.workers, data=args.data, lease_s=args.lease_s,
+                      debug=args.debug, verbose=args.verbose)
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # named by the verb's own parser, so the hint points at `rigfit VERB --help`
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))  # noqa: SLF001
+        (sub.choices.get(args.command) or parser).error(f"unrecognized arguments: {' '.join(extra)}")
     if not args.command:
         parser.print_help()
         return 2

@@ -1,0 +1,1 @@
+"""The HTTP layer: dependencies, schemas and routes (CONTRACT.md, HTTP)."""

@@ -1,0 +1,307 @@
+"""/jobs: create (upload frames), list, read, events, previews, animation, cancel (CONTRACT.md, HTTP).
+
+- POST /jobs (multipart: `rig_id`, 1+ `frames` files (images, one zip of images, or one video), optional
+  `options` JSON, optional `fps`, `start_frame`): every frame is decoded and checked before anything is
+  created (rigfit_api.uploads); 202 {"id", "state": "queued", ...}. Limits: max_upload_mb (413),
+  max_frames, max_image_pixels; bad options: 400 `bad_options` / 422 `option_unsupported`.
+- GET /jobs?offset&limit&state (newest first), GET /jobs/{id}: JobPublic, with `eta_s` = elapsed since
+  started_at / frames ended x frames left (null when unknown, 0 once completed or failed).
+- GET /jobs/{id}/events: server-sent events (polls the store every POLL_S): `frame` {n, state, loss,
+  confidence, preview_url, error} for every ended frame in done_seq order, `progress` {frames_done,
+  frames_failed, frames_total, eta_s} when it changes, `done` {state, error} at the end, then the stream
+  closes. Every event has `id: <done_seq of the last frame sent>`, so `Last-Event-ID` resumes after it; a
+  comment line every HEARTBEAT_S keeps proxies from closing an idle stream.
+- GET /jobs/{id}/frames/{n}/preview.png: the trainer's target | fit | difference sheet (404 until written).
+- GET /jobs/{id}/animation?format=json|fbx|bvh|glb|blend: see rigfit_api.exporter.
+- POST /jobs/{id}/cancel: 200 with the job (state cancelled); 409 `job_finished` for an ended job.
+Another key's job answers 404 `job_not_found`, exactly like a missing one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import shutil
+import time
+import uuid
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from rigfit_proto.registration import Registration
+from rigfit_trainer.options import DEFAULT_METHOD, OptionError, parse_options
+
+from ...errors import ApiError, BadRequest, ConflictError, NotFoundError, Unprocessable
+from ...exporter import FORMATS, MEDIA_TYPES, animation_document, export_file, write_job_info
+from ...store.errors import NotFound
+from ...store.models import Frame, Job, Rig
+from ...uploads import ByteBudget, FrameLimits, stage_frames
+from ..deps import OwnerDep, SettingsDep, StoreDep, Offset, FrameIndex
+from ..schemas import ERROR_RESPONSES, JobCreate, JobPublic, JobsPublic, JobState, multipart_body
+from .rigs import _text_field
+
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERROR_RESPONSES)
+POLL_S = 0.5
+HEARTBEAT_S = 15.0
+FORM_FIELDS = ("rig_id", "frames", "options", "fps", "start_frame")
+MAX_FIELD_BYTES = 1024 * 1024
+DEFAULT_FPS = 24.0
+
+
+def eta_s(job: Job, now: float) -> float | None:
+    """Seconds left: elapsed since started_at / frames ended x frames left; None when unknown."""
+    if job.state in ("completed", "failed"):
+        return 0.0
+    if job.state != "running" or job.started_at is None:
+        return None
+    ended = job.frames_done + job.frames_failed
+    if ended <= 0:
+        return None
+    left = max(job.frames_total - ended, 0)
+    return round(max(now - job.started_at, 0.0) / ended * left, 3)
+
+
+def job_public(job: Job, now: float | None = None) -> JobPublic:
+    return JobPublic(id=job.id, rig_id=job.rig_id, state=job.state, frames_total=job.frames_total,
+                     frames_done=job.frames_done, frames_failed=job.frames_failed,
+                     eta_s=eta_s(job, time.time() if now is None else now), error=job.error, options=job.options,
+                     created_at=job.created_at, started_at=job.started_at, finished_at=job.finished_at)
+
+
+def owned_job(store, owner: str, job_id: str) -> Job:
+    job = store.get_job(owner, job_id)
+    if job is None:
+        raise NotFoundError(f"no job {job_id}", "job_not_found")
+    return job
+
+
+# -- POST /jobs --------------------------------------------------------------------------------------------------
+
+def _number_field(form, name: str, kind, minimum, exclusive: bool):
+    text = _text_field(form, name)
+    if text is None:
+        return None
+    try:
+        value = kind(text)
+    except ValueError:
+        raise Unprocessable(f"form field {name}: {text[:40]!r} is not a{'n integer' if kind is int else ' number'}") from None
+    if (kind is float and not math.isfinite(value)) or value < minimum or (exclusive and value == minimum):
+        raise Unprocessable(f"form field {name}: must be {'>' if exclusive else '>='} {minimum}")
+    return value
+
+
+def _options(text: str | None, registration: dict) -> dict:
+    try:
+        opts = parse_options(text)
+    except OptionError as e:
+        raise ApiError(422 if e.code == "option_unsupported" else 400, e.code, e.message) from None
+    if opts.bones is not None:
+        known = {c.get("name") for c in registration.get("facial_controls", []) if isinstance(c, dict)}
+        unknown = [b for b in opts.bones if b not in known]
+        if unknown:
+            raise BadRequest(f"options.bones: not facial controls of this rig: {', '.join(map(str, unknown[:10]))}",
+                             "bad_options")
+    return opts.model_dump(mode="json", exclude_unset=True)
+
+
+def _make_job(settings, store, owner: str, rig: Rig, frames: list[UploadFile], options: dict,
+              fps: float | None, start_frame: int) -> Job:
+    """Decode every frame into DATA/jobs/<id>/frames, then insert the job; nothing is left behind on failure."""
+    try:
+        reg = Registration.model_validate(rig.registration)
+    except ValidationError:
+        raise ConflictError(f"rig {rig.id} has an unreadable registration: upload it again", "rig_invalid") from None
+    job_id = uuid.uuid4().hex
+    folder = settings.jobs_dir / job_id
+    work = settings.tmp_dir / f"job-{job_id}"
+    limits = FrameLimits(settings.max_frames, settings.max_image_pixels, 4 * settings.max_upload_bytes)
+    try:
+        staged = stage_frames(frames, work, folder / "frames", resolution=tuple(reg.camera.resolution),
+                              background=tuple(reg.render.background), limits=limits,
+                              budget=ByteBudget(settings.max_upload_bytes))
+        write_job_info(folder, rig, settings.rigs_dir / rig.id / "reg", fps=fps or staged.fps or DEFAULT_FPS,
+                       start_frame=start_frame, method=options.get("method", DEFAULT_METHOD))
+        try:
+            return store.create_job(owner, job_id, rig.id, options, staged.sources)
+        except NotFound:
+            raise NotFoundError(f"no rig {rig.id} (deleted meanwhile)", "rig_not_found") from None
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+_CREATE_DOC = multipart_body({
+    "rig_id": {"type": "string"},
+    "frames": {"type": "array", "items": {"type": "string", "format": "binary"},
+               "description": "image files, or one zip of images, or one video"},
+    "options": {"type": "string", "description": JobCreate.model_fields["options"].description},
+    "fps": {"type": "number", "description": JobCreate.model_fields["fps"].description},
+    "start_frame": {"type": "integer", "description": JobCreate.model_fields["start_frame"].description},
+}, ["rig_id", "frames"])
+
+
+@router.post("", status_code=202, response_model=JobPublic, openapi_extra=_CREATE_DOC,
+             summary="upload frames and queue a job")
+async def create_job(request: Request, owner: OwnerDep, settings: SettingsDep, store: StoreDep) -> JSONResponse:
+    try:
+        form = await request.form(max_files=settings.max_frames, max_fields=20, max_part_size=MAX_FIELD_BYTES)
+    except StarletteHTTPException as e:
+        if "too many files" in str(e.detail).lower():
+            raise Unprocessable(f"more than {settings.max_frames} frames (max_frames)", "too_many_frames") from None
+        raise
+    try:
+        unknown = sorted(set(form.keys()) - set(FORM_FIELDS))
+        if unknown:
+            raise Unprocessable(f"unknown form field(s) {', '.join(unknown)}: known are {', '.join(FORM_FIELDS)}")
+        rig_id = _text_field(form, "rig_id")
+        if rig_id is None:
+            raise Unprocessable("form field rig_id is required")
+        frames = form.getlist("frames")
+        if not frames:
+            raise Unprocessable("send one or more `frames` files: images, one zip of images, or one video",
+                                "frames_invalid")
+        if not all(isinstance(f, UploadFile) for f in frames):
+            raise Unprocessable("form field frames: must be files, not text", "frames_invalid")
+        fps = _number_field(form, "fps", float, 0, exclusive=True)
+        start_frame = _number_field(form, "start_frame", int, 0, exclusive=False) or 0
+        rig = await run_in_threadpool(store.get_rig, owner, rig_id)
+        if rig is None:
+            raise NotFoundError(f"no rig {rig_id}", "rig_not_found")
+        options = _options(_text_field(form, "options"), rig.registration)
+        job = await run_in_threadpool(_make_job, settings, store, owner, rig, frames, options, fps, start_frame)
+    finally:
+        await form.close()
+    return JSONResponse(job_public(job).model_dump(mode="json"), status_code=202)
+
+
+# -- reads ---------------------------------------------------------------------------------------------------------
+
+@router.get("", response_model=JobsPublic, summary="this key's jobs, newest first")
+def list_jobs(owner: OwnerDep, store: StoreDep, offset: Offset = 0,
+              limit: Annotated[int, Query(ge=1, le=100)] = 20, state: JobState | None = None) -> JobsPublic:
+    items, total = store.list_jobs(owner, offset, limit, state)
+    now = time.time()
+    return JobsPublic(items=[job_public(j, now) for j in items], total=total, offset=offset, limit=limit)
+
+
+@router.get("/{job_id}", response_model=JobPublic, summary="one job's state")
+def get_job(job_id: str, owner: OwnerDep, store: StoreDep) -> JobPublic:
+    return job_public(owned_job(store, owner, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic, summary="cancel a queued or running job")
+def cancel_job(job_id: str, owner: OwnerDep, store: StoreDep) -> JobPublic:
+    job = owned_job(store, owner, job_id)
+    if job.ended:
+        raise ConflictError(f"job {job.id} has ended already ({job.state})", "job_finished")
+    job = store.cancel_job(owner, job.id)
+    if job is None:
+        raise NotFoundError(f"no job {job_id}", "job_not_found")
+    if job.state != "cancelled":
+        raise ConflictError(f"job {job.id} has ended already ({job.state})", "job_finished")
+    return job_public(job)
+
+
+@router.get("/{job_id}/frames/{n}/preview.png", response_class=FileResponse, summary="target | fit | difference",
+            responses={200: {"content": {"image/png": {}}}})
+def frame_preview(job_id: str, n: FrameIndex, owner: OwnerDep, settings: SettingsDep, store: StoreDep) -> FileResponse:
+    job = owned_job(store, owner, job_id)
+    if not 0 <= n < job.frames_total:
+        raise NotFoundError(f"job {job.id} has frames 0 to {job.frames_total - 1}, not {n}", "frame_not_found")
+    path = settings.jobs_dir / job.id / "previews" / f"{int(n)}.png"
+    if not path.is_file():
+        raise NotFoundError(f"frame {n} of job {job.id} has no preview yet", "preview_not_ready")
+    return FileResponse(path, media_type="image/png")
+
+
+@router.get("/{job_id}/animation", summary="the animation (json while running: the frames fitted so far)",
+            responses={200: {"content": {"application/json": {}, "application/octet-stream": {}}}})
+async def animation(job_id: str, owner: OwnerDep, settings: SettingsDep, store: StoreDep,
+                    format: Annotated[str, Query(description="json, fbx, bvh, glb or blend")] = "json"):
+    fmt = format.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise BadRequest(f"format={format[:20]}: choose one of {', '.join(FORMATS)}", "format_unknown")
+    job = await run_in_threadpool(owned_job, store, owner, job_id)
+    if fmt == "json":
+        doc, partial = await run_in_threadpool(animation_document, settings, store, job)
+        return JSONResponse(doc, headers={"X-Rigfit-Partial": "true" if partial else "false",
+                                          "Content-Disposition": f'inline; filename="{job.id}.json"'})
+    path = await run_in_threadpool(export_file, settings, store, job, fmt)
+    return FileResponse(path, media_type=MEDIA_TYPES[fmt], filename=f"{job.id}.{fmt}")
+
+
+# -- events ----------------------------------------------------------------------------------------------------------
+
+def _event(name: str, data: dict, seq: int) -> str:
+    return f"id: {seq}\nevent: {name}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+def _frame_data(job_id: str, f: Frame) -> dict:
+    result = f.result or {}
+    data = {"n": f.n, "state": f.state, "source": f.source, "loss": f.loss, "confidence": result.get("confidence"),
+            "preview_url": f"/api/v1/jobs/{job_id}/frames/{f.n}/preview.png" if f.state == "done" else None}
+    if f.state == "failed":
+        data["error"] = f.error
+    return data
+
+
+def _progress_data(job: Job) -> dict:
+    return {"frames_done": job.frames_done, "frames_failed": job.frames_failed, "frames_total": job.frames_total,
+            "eta_s": eta_s(job, time.time()), "state": job.state}
+
+
+async def _events(request: Request, store, owner: str, job_id: str, seq: int):
+    last_progress = None
+    last_sent = time.monotonic()
+    yield "retry: 2000\n\n"
+    while True:
+        job = await run_in_threadpool(store.get_job, owner, job_id)
+        if job is None:  # deleted (retention) while streaming
+            yield _event("done", {"state": "deleted", "error": "the job was deleted"}, seq)
+            return
+        ended = await run_in_threadpool(store.ended_frames, job_id, seq)
+        for f in ended:  # read after the job: a job seen ended has all its frames ended
+            seq = max(seq, f.done_seq or 0)
+            yield _event("frame", _frame_data(job_id, f), seq)
+        progress = _progress_data(job)
+        key = (job.frames_done, job.frames_failed, job.state)
+        if key != last_progress:
+            last_progress = key
+            yield _event("progress", progress, seq)
+            last_sent = time.monotonic()
+        if ended:
+            last_sent = time.monotonic()
+        if job.ended:
+            yield _event("done", {"state": job.state, "error": job.error}, seq)
+            return
+        if time.monotonic() - last_sent >= HEARTBEAT_S:
+            yield ": heartbeat\n\n"
+            last_sent = time.monotonic()
+        if await request.is_disconnected():
+            return
+        await asyncio.sleep(POLL_S)
+
+
+@router.get("/{job_id}/events", summary="server-sent events: progress, frame, done",
+            responses={200: {"content": {"text/event-stream": {}}}})
+async def job_events(job_id: str, request: Request, owner: OwnerDep, store: StoreDep,
+                     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None) -> StreamingResponse:
+    seq = 0
+    if last_event_id is not None and last_event_id.strip():
+        try:
+            seq = int(last_event_id.strip())
+        except ValueError:
+            raise Unprocessable("Last-Event-ID must be an id this stream sent (an integer)") from None
+        if seq < 0:
+            raise Unprocessable("Last-Event-ID must be >= 0")
+    job = await run_in_threadpool(owned_job, store, owner, job_id)
+    return StreamingResponse(_events(request, store, owner, job.id, seq), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})

@@ -1,0 +1,98 @@
+"""Request and response bodies of the HTTP contract (CONTRACT.md, "HTTP"), in Create/Public sets.
+
+Public models are what the gateway answers; the multipart forms of POST /rigs and POST /jobs are parsed by
+the routes themselves (so the API key is checked before the upload is read) and described for OpenAPI by
+`multipart_body`. Every field the contract names is here; the others are additive.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+JobState = Literal["queued", "running", "completed", "failed", "cancelled"]
+ENDED_STATES = ("completed", "failed", "cancelled")
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(description="stable machine-readable code, e.g. upload_too_large")
+    message: str = Field(description="what to fix, for people")
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok"] = "ok"
+    workers: int = Field(description="live render workers of the broker (0 when unknown)")
+    version: str
+
+
+class RigCreate(BaseModel):
+    """The optional form fields of POST /rigs (the rig itself is the `file` part)."""
+
+    armature: str | None = None
+    head_bone: str | None = None
+    include: str | None = Field(None, description="regex of bones to consider even if excluded by default")
+    exclude: str | None = Field(None, description="regex of bones never to use as controls")
+
+
+class RigPublic(BaseModel):
+    id: str
+    sha256: str = Field(description="sha256 of the uploaded bytes")
+    filename: str
+    options: dict[str, Any] = Field(description="the registration options given at upload")
+    registration: dict[str, Any] = Field(description="registration.json (format rigfit.registration/1)")
+    created_at: float
+
+
+class RigsPublic(BaseModel):
+    items: list[RigPublic]
+    total: int
+    offset: int
+    limit: int
+
+
+class JobCreate(BaseModel):
+    """The form fields of POST /jobs besides the `frames` files."""
+
+    rig_id: str
+    options: str | None = Field(None, description="job options as JSON (CONTRACT.md, Job options)")
+    fps: float | None = Field(None, gt=0, description="frames per second (default: the video's, else 24)")
+    start_frame: int = Field(0, ge=0, description="scene frame of the first input frame")
+
+
+class JobPublic(BaseModel):
+    id: str
+    rig_id: str
+    state: JobState
+    frames_total: int
+    frames_done: int
+    frames_failed: int = 0
+    eta_s: float | None = Field(None, description="seconds left, estimated; null when unknown")
+    error: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+    created_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+
+
+class JobsPublic(BaseModel):
+    items: list[JobPublic]
+    total: int
+    offset: int
+    limit: int
+
+
+def multipart_body(properties: dict[str, dict], required: list[str]) -> dict:
+    """`openapi_extra` describing a multipart/form-data request body (for routes that parse the form)."""
+    return {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+        "type": "object", "properties": properties, "required": required}}}}}
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    s: {"model": ErrorBody, "description": d} for s, d in {
+        400: "bad request", 401: "missing, unknown or revoked X-API-Key", 404: "not found (or another key's)",
+        409: "state conflict", 413: "upload too large", 422: "invalid input"}.items()}
