@@ -117,10 +117,12 @@ class MemoryWatch(threading.Thread):
             cmd = p.cmdline()
         except psutil.Error:
             return "?"
-        for verb in ("api", "trainer", "renderer", "broker", "up"):
+        for verb in ("api", "trainer", "renderer", "broker", "up", "register"):
             if verb in cmd[1:4]:
                 return verb
-        return Path(cmd[0]).name if cmd else "?"
+        if "-m" in cmd[:-1]:  # e.g. the export subprocess, python -m rigfit_renderer.export
+            return cmd[cmd.index("-m") + 1]
+        return " ".join(Path(c).name for c in cmd[:3]) if cmd else "?"
 
     def run(self) -> None:
         while not self._stop.wait(0.5):

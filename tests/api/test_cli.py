@@ -78,7 +78,7 @@ def test_render_help_lists_the_flags():
 
 
 @pytest.mark.parametrize("verb", ["up", "keys", "trainer", "api"])
-def test_planned_verb_is_a_clean_error(verb):
+def test_bad_verb_arguments_are_a_clean_error(verb):
     assert_clean_error(rigfit(verb, "x"), f"rigfit {verb}")
 
 
