@@ -269,7 +269,7 @@ LIMITS = {
     "video_without_frames": (lambda: [("empty.avi", video(0, ext="avi"), "video/x-msvideo")], 422, "frames_invalid",
                              "no frames"),
     "unreadable_video": (lambda: [("junk.mp4", b"\0\0\0\x18ftypmp42" + b"\0" * 100, "video/mp4")], 422,
-                         "frames_invalid", "junk.mp4"),
+                         "frames_invalid", "junk.mp4"),  # and no server path in the message (checked below)
     "video_and_image": (lambda: [("a.png", png(), "image/png"), ("clip.mp4", video(2), "video/mp4")], 422,
                         "frames_invalid", "not a mix"),
     "two_zips": (lambda: [("a.zip", zip_bytes({"a.png": png()}), "application/zip"),
@@ -286,7 +286,10 @@ LIMITS = {
 def test_every_limit_and_bad_input_is_a_4xx_that_leaves_nothing(env, case):
     make, status, code, needle = LIMITS[case]
     before = snapshot(env)
-    assert_error(post_job(env, make()), status, code, needle)
+    resp = post_job(env, make())
+    msg = assert_error(resp, status, code, needle)
+    print(f"BAD-INPUT | {case} | {resp.status_code} {code} | {msg} |")  # `pytest -s` lists every answer
+    assert str(env["data"].parent) not in msg, "an error message shows a server path"
     assert snapshot(env) == before
 
 

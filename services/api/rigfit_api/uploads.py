@@ -416,7 +416,7 @@ def _video_probe(path: Path, label: str, limits: FrameLimits) -> None:
                 raise Unprocessable(f"{label} holds {s.frames} frames, more than the limit of {limits.max_frames} "
                                     "(max_frames)", "too_many_frames")
     except av.FFmpegError as e:
-        raise _frames_invalid(f"{label} is not a readable video: {e}") from None
+        raise _frames_invalid(f"{label} is not a readable video: {getattr(e, 'strerror', None) or type(e).__name__}") from None
 
 
 def _stage_video(label: str, path: Path, out_dir: Path, resolution, background, limits: FrameLimits) -> StagedFrames:
@@ -439,7 +439,7 @@ def _stage_video(label: str, path: Path, out_dir: Path, resolution, background, 
     except FramesError as e:
         raise _frames_invalid(str(e).replace(path.name, label)) from None
     except av.FFmpegError as e:
-        raise _frames_invalid(f"{label} is not a readable video: {e}") from None
+        raise _frames_invalid(f"{label} is not a readable video: {getattr(e, 'strerror', None) or type(e).__name__}") from None
     if not staged.sources:
         raise _frames_invalid(f"{label} holds no frames")
     return staged

@@ -132,7 +132,7 @@ def _video(path: Path, resolution, background):
     try:
         container = av.open(str(path))
     except av.FFmpegError as e:
-        raise FramesError(f"{path.name} is not a readable video: {e}") from None
+        raise FramesError(f"{path.name} is not a readable video: {getattr(e, 'strerror', None) or type(e).__name__}") from None
     with container:
         if not container.streams.video:
             raise FramesError(f"{path.name} has no video stream")
