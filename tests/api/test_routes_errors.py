@@ -12,23 +12,12 @@ from fastapi.testclient import TestClient
 
 from rigfit_api import __version__
 from rigfit_api.main import create_app
+from api_helpers import assert_error
 from rigfit_api.settings import Settings
 
 MB = 1024 * 1024
 
 
-def assert_error(resp, status: int, code: str | None = None, *needles: str) -> str:
-    assert resp.status_code == status, resp.text
-    assert resp.headers["content-type"].startswith("application/json"), resp.headers
-    body = resp.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}, body
-    assert "Traceback" not in resp.text and 'File "' not in resp.text
-    assert body["error"]["message"].strip()
-    if code is not None:
-        assert body["error"]["code"] == code, body
-    for needle in needles:
-        assert needle.lower() in body["error"]["message"].lower(), body
-    return body["error"]["message"]
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ from fastapi.testclient import TestClient
 
 from rigfit_api.api.routes import jobs as jobs_routes
 from rigfit_api.main import Retention, create_app
+from api_helpers import assert_error
 from rigfit_api.settings import Settings
 from rigfit_proto.bundle import bundle_id
 
@@ -89,15 +90,6 @@ def parse_sse(text: str) -> list[dict]:
     return out
 
 
-def assert_error(resp, status: int, code: str, *needles: str) -> str:
-    assert resp.status_code == status, resp.text
-    body = resp.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}, body
-    assert body["error"]["code"] == code, body
-    assert "Traceback" not in resp.text
-    for needle in needles:
-        assert needle.lower() in body["error"]["message"].lower(), body
-    return body["error"]["message"]
 
 
 @pytest.fixture(scope="module")

@@ -13,21 +13,13 @@ from fastapi.testclient import TestClient
 
 from conftest import RIG_FILES
 from rigfit_api.main import create_app
+from api_helpers import assert_error
 from rigfit_api.settings import Settings
 
 KAIJU = RIG_FILES["kaiju"]
 API = "/api/v1"
 
 
-def assert_error(resp, status: int, code: str, *needles: str) -> str:
-    assert resp.status_code == status, resp.text
-    body = resp.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}, body
-    assert body["error"]["code"] == code, body
-    assert "Traceback" not in resp.text
-    for needle in needles:
-        assert needle.lower() in body["error"]["message"].lower(), body
-    return body["error"]["message"]
 
 
 def upload(client, key, path, name=None, **fields):

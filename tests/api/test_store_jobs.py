@@ -10,28 +10,10 @@ import uuid
 import pytest
 
 from rigfit_api.store import Conflict, NotFound, Store
+from api_helpers import Clock, clock, store  # noqa: F401  (fixtures)
 from rigfit_api.store.engine import resolve_url
 
 
-class Clock:
-    def __init__(self, t: float = 1_000_000.0):
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-
-@pytest.fixture
-def clock():
-    return Clock()
-
-
-@pytest.fixture
-def store(store_url, tmp_path, clock):
-    s = Store.open(store_url, tmp_path, clock=clock)
-    s.create_schema()
-    yield s
-    s.close()
 
 
 def uid() -> str:

@@ -12,27 +12,9 @@ import uuid
 import pytest
 
 from rigfit_api.store import MAX_ATTEMPTS, Store
+from api_helpers import Clock, clock, store  # noqa: F401  (fixtures)
 
 
-class Clock:
-    def __init__(self, t: float = 1_000_000.0):
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-
-@pytest.fixture
-def clock():
-    return Clock()
-
-
-@pytest.fixture
-def store(store_url, tmp_path, clock):
-    s = Store.open(store_url, tmp_path, clock=clock)
-    s.create_schema()
-    yield s
-    s.close()
 
 
 def make_job(store, n_frames: int, owner: str = "alice", options: dict | None = None) -> str:

@@ -74,6 +74,16 @@ def start(w, pool, lease_s=3.0):
     return stop, th
 
 
+def run_to_the_end(w, pool, job, timeout):
+    """Run a trainer until `job` has ended (completed or failed), then stop it."""
+    stop, th = start(w, pool)
+    try:
+        wait(lambda: w["store"].get_job(w["owner"], job).state in ("completed", "failed"), timeout, "the job to end")
+    finally:
+        stop.set()
+        th.join(30)
+
+
 def wait(pred, timeout, what):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -86,12 +96,7 @@ def wait(pred, timeout, what):
 def test_fits_a_sequence_once_with_previews(world, pool):
     w, space = world, world["space"]
     job = make_job(w, pool, [jaw_open(space), jaw_open(space), space.neutral()], {"budget": {"renders": 120}})
-    stop, th = start(w, pool)
-    try:
-        wait(lambda: w["store"].get_job(w["owner"], job).state in ("completed", "failed"), 240, "the job to end")
-    finally:
-        stop.set()
-        th.join(30)
+    run_to_the_end(w, pool, job, 240)
     j = w["store"].get_job(w["owner"], job)
     assert (j.state, j.frames_done, j.frames_failed, j.error) == ("completed", 3, 0, None)
     frames = w["store"].frames(job)
@@ -146,12 +151,7 @@ def test_shutdown_requeues_the_frame_in_flight(world, pool):
 def test_unfittable_frames_fail_with_a_reason_and_the_rest_complete(world, pool):
     w, space = world, world["space"]
     job = make_job(w, pool, [space.neutral(), jaw_open(space)], {"budget": {"renders": 40}}, corrupt=(0,))
-    stop, th = start(w, pool)
-    try:
-        wait(lambda: w["store"].get_job(w["owner"], job).state in ("completed", "failed"), 120, "the job to end")
-    finally:
-        stop.set()
-        th.join(30)
+    run_to_the_end(w, pool, job, 120)
     f0, f1 = w["store"].frames(job)
     assert f0.state == "failed" and "unreadable" in f0.error
     assert f1.state == "done"
