@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--workers", type=int, default=2, metavar="N", help="render workers (default 2)")
     u.add_argument("--data", default="rigfit-data", metavar="DIR",
                    help="data directory with the SQLite store (default ./rigfit-data)")
+    u.add_argument("--trainers", type=int, default=None, metavar="N",
+                   help="trainers, each fitting one frame at a time (default: as many as --workers)")
     u.add_argument("--lease-s", type=float, default=30.0, metavar="S",
                    help="the trainer's frame lease: how soon a frame of a dead trainer is fitted again (default 30)")
 
@@ -201,7 +203,7 @@ def _run(args: argparse.Namespace) -> int:
         from .up import run_up
 
         return run_up(host=args.host, port=args.port, workers=args.workers, data=args.data, lease_s=args.lease_s,
-                      debug=args.debug, verbose=args.verbose)
+                      trainers=args.trainers, debug=args.debug, verbose=args.verbose)
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
 

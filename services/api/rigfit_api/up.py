@@ -1,11 +1,12 @@
-"""`rigfit up [--host 127.0.0.1] [--port 8000] [--workers 2] [--data ./rigfit-data]`: the whole local stack.
+"""`rigfit up [--host 127.0.0.1] [--port 8000] [--workers 2] [--trainers N] [--data ./rigfit-data]`: the stack.
 
 Child processes, all of them the real services (the same commands docker-compose runs), on loopback with the
 SQLite store in DATA:
 
     broker       rigfit broker --bind tcp://127.0.0.1:<free port>
     renderer-i   rigfit renderer --connect <broker>               (N of them)
-    trainer      rigfit trainer --broker <broker> --data DATA
+    trainer      rigfit trainer --broker <broker> --data DATA      (--trainers of them, default --workers:
+                 a trainer fits one frame at a time and keeps about one worker busy; named trainer-i if > 1)
     api          rigfit api --host H --port P --broker <broker> --data DATA
 
 On a data directory whose store has no key yet, a key named "default" is created and printed (stdout, once).
@@ -113,6 +114,7 @@ class Stack:
     workers: int
     data: Path
     lease_s: float = 30.0
+    trainers: int = 1
     debug: bool = False
     verbose: bool = False
     children: list[Child] = field(default_factory=list)
@@ -130,8 +132,10 @@ class Stack:
         for i in range(1, self.workers + 1):
             kids.append(Child(f"renderer-{i}", ["renderer", "--connect", self.broker, *flags,
                                                 *(["--verbose"] if self.verbose else [])], False, "renderer"))
-        kids.append(Child("trainer", ["trainer", "--broker", self.broker, "--data", data,
-                                      "--lease-s", str(self.lease_s), *flags], False, "trainer"))
+        for i in range(1, self.trainers + 1):  # one frame per trainer at a time: more trainers keep more workers busy
+            kids.append(Child("trainer" if self.trainers == 1 else f"trainer-{i}",
+                              ["trainer", "--broker", self.broker, "--data", data, "--lease-s", str(self.lease_s),
+                               *flags], False, "trainer"))
         kids.append(Child("api", ["api", "--host", self.host, "--port", str(self.port), "--broker", self.broker,
                                   "--data", data, *flags], True, "api"))
         width = max(len(c.name) for c in kids)
@@ -315,12 +319,15 @@ def _lock(data: Path):
 
 
 def run_up(*, host: str = "127.0.0.1", port: int = 8000, workers: int = 2, data: str = "rigfit-data",
-           lease_s: float = 30.0, debug: bool = False, verbose: bool = False) -> int:
+           lease_s: float = 30.0, trainers: int | None = None, debug: bool = False, verbose: bool = False) -> int:
     from .keys_cli import open_store
     from .serve import listen
 
     if workers < 1 or workers > 256:
         raise RigfitError(f"--workers must be between 1 and 256, got {workers}")
+    trainers = workers if trainers is None else trainers
+    if trainers < 1 or trainers > 64:
+        raise RigfitError(f"--trainers must be between 1 and 64, got {trainers}")
     if not lease_s > 0:
         raise RigfitError(f"--lease-s must be positive, got {lease_s}")
     data_dir = Path(data).expanduser().resolve()
@@ -338,7 +345,7 @@ def run_up(*, host: str = "127.0.0.1", port: int = 8000, workers: int = 2, data:
                      f"makes more): {token}")
         finally:
             store.close()
-        return Stack(host=host, port=port, workers=workers, data=data_dir, lease_s=lease_s, debug=debug,
+        return Stack(host=host, port=port, workers=workers, data=data_dir, lease_s=lease_s, trainers=trainers, debug=debug,
                      verbose=verbose).run()
     finally:
         lock.close()
