@@ -44,9 +44,9 @@ def _free_port() -> int:
 
 
 class Stack:
-    def __init__(self, tmp: Path):
-        self.tmp, self.port, self.data = tmp, _free_port(), tmp / "data"
-        self.out, self.err = tmp / "up.stdout", tmp / "up.stderr"
+    def __init__(self, tmp: Path, data: Path | None = None, run: str = "up"):
+        self.tmp, self.port, self.data = tmp, _free_port(), data or tmp / "data"
+        self.out, self.err = tmp / f"{run}.stdout", tmp / f"{run}.stderr"
         env = {k: v for k, v in subprocess_env().items() if not k.startswith("RIGFIT_")}
         env["HOME"] = str(tmp / "home")  # the render workers' rig cache lands here, not in the real ~
         self.proc = subprocess.Popen(
@@ -275,3 +275,47 @@ def test_sigint_stops_everything_with_exit_0(stack):
     err = stack.err.read_text(errors="replace")
     assert "Traceback" not in err, stack.log()
     print(f"rigfit up stopped in {time.monotonic() - started:.1f} s")
+
+
+def test_a_crashed_stack_restarted_on_its_data_resumes_the_job(tmp_path_factory):
+    """Power loss mid-job: `up` and every child SIGKILLed (nothing requeued cleanly). A new `up` on the same
+    data dir prints no new key, the old key still works, and the job completes: frames fitted before the
+    crash are kept as they were, the frame in flight is fitted again once its lease runs out, each once."""
+    tmp = tmp_path_factory.mktemp("crash")
+    first = Stack(tmp, run="first")
+    try:
+        first.wait_up()
+        with httpx.Client(base_url=first.url, headers={"X-API-Key": first.key}, timeout=120) as c:
+            with open(KAIJU, "rb") as f:
+                rig_body = c.post("/rigs", files={"file": (KAIJU.name, f, "application/octet-stream")}).json()
+            job_id = post_job(c, rig_body, 4)
+            deadline = time.monotonic() + 180
+            while (job := c.get(f"/jobs/{job_id}").json())["frames_done"] < 1:
+                assert time.monotonic() < deadline, first.log()
+                time.sleep(0.1)
+            assert job["frames_done"] < 4, "the job ended before the crash: make it longer"
+            before = {f["frame"]: f for f in c.get(f"/jobs/{job_id}/animation").json()["frames"]}
+        first.remember_children()
+        for p in [psutil.Process(first.proc.pid), *first.children.values()]:
+            try:
+                p.kill()
+            except psutil.Error:
+                pass
+        first.proc.wait(10)
+        psutil.wait_procs(list(first.children.values()), timeout=10)
+    finally:
+        first.kill()
+    second = Stack(tmp, data=first.data, run="second")
+    try:
+        second.wait_up()
+        assert second.key is None, "a new key was printed for a data dir that has one"
+        with httpx.Client(base_url=second.url, headers={"X-API-Key": first.key}, timeout=120) as c:
+            got = events(c, job_id)
+            assert got[-1][1]["state"] == "completed", (got, second.log())
+            job = c.get(f"/jobs/{job_id}").json()
+            assert job["frames_done"] == job["frames_total"] == 4 and job.get("frames_failed", 0) == 0, job
+            after = {f["frame"]: f for f in check_animation(c, job_id, 4)["frames"]}
+        for n, f in before.items():  # written once: the frames fitted before the crash are untouched
+            assert after[n] == f, (n, f, after[n])
+    finally:
+        second.kill()
