@@ -11,7 +11,8 @@
    (bench/targets.damage), zipped as PNGs (the fitter never sees the poses).
 3. Uploads the rig (POST /rigs: registration included) and the job (POST /jobs, options
    {"budget": {"renders": R}}), follows GET /jobs/{id}/events to `done`, downloads the JSON animation.
-4. While the job runs: C concurrent clients each issue Q GET /jobs/{id}; p50/p95/max latency.
+4. While the job runs: C concurrent clients (threads of this process, on the same CPUs) each issue Q
+   GET /jobs/{id}; p50/p95/max latency; then the same once the job is done (the gateway alone).
 5. Memory: peak RSS of every process under `rigfit up` (sampled every 0.5 s), by role.
 Prints one table. Frames/s is end to end: from POST /jobs to the `done` event.
 """
@@ -221,6 +222,7 @@ def main(argv=None) -> int:
                         break
             t_done = time.monotonic() - t1
             hammer_thread.join()
+            idle_lat = hammer(base, headers, job_id, args.clients, args.requests)  # again, with the fitting over
             anim = c.get(f"/jobs/{job_id}/animation", params={"format": "json"}).json()
     finally:
         watch.stop()
@@ -247,6 +249,9 @@ def main(argv=None) -> int:
     print(f"| frames fitted / s, end to end | {n_done / t_done:.3f} ({n_done} frames in the animation) |")
     print(f"| GET /jobs/{{id}}: {len(lat)} requests from {args.clients} clients, p50 / p95 / max | "
           f"{1e3 * q[49]:.1f} / {1e3 * q[94]:.1f} / {1e3 * lat[-1]:.1f} ms |" if lat else "| GET latency | n/a |")
+    iq = statistics.quantiles(sorted(idle_lat), n=100)
+    print(f"| the same after the job (no fitting running), p50 / p95 / max | "
+          f"{1e3 * iq[49]:.1f} / {1e3 * iq[94]:.1f} / {1e3 * max(idle_lat):.1f} ms |")
     for role, rss in sorted(watch.peak.items()):
         print(f"| peak RSS {role} | {rss / 2**20:.0f} MiB |")
     return 0 if done and done.get("state") == "completed" and n_done == args.frames else 1
