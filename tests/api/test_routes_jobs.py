@@ -435,6 +435,9 @@ def test_job_life_events_previews_and_animation(env):
     mtime = cached.stat().st_mtime_ns
     assert c.get(f"{API}/jobs/{jid}/animation?format=fbx", headers=H(env)).content == fbx.content
     assert cached.stat().st_mtime_ns == mtime
+    for fmt, magic in (("bvh", b"HIERARCHY"), ("glb", b"glTF"), ("blend", b"BLENDER")):  # the other exports
+        got = c.get(f"{API}/jobs/{jid}/animation?format={fmt}", headers=H(env))
+        assert got.status_code == 200 and got.content.startswith(magic), (fmt, got.status_code, got.content[:80])
     assert list((env["data"] / "tmp").iterdir()) == []
 
 

@@ -64,6 +64,22 @@ def test_upload_registers_the_rig(env):
     assert list((env["data"] / "tmp").iterdir()) == []
 
 
+def test_a_zip_holding_the_rig_registers_it(env, tmp_path):
+    import zipfile
+
+    bundle = tmp_path / "character.zip"
+    with zipfile.ZipFile(bundle, "w") as z:
+        z.write(env["blend"], "character/sample_rig.blend")
+        z.writestr("character/textures/readme.txt", "textures travel beside the rig")
+    resp = upload(env["client"], env["keys"]["bob"], bundle)
+    assert resp.status_code == 201, resp.text
+    rig = resp.json()
+    assert rig["filename"] == "character.zip"
+    assert {c["name"] for c in rig["registration"]["facial_controls"]} == \
+        {c["name"] for c in env["rig"]["registration"]["facial_controls"]}
+    assert env["client"].delete(f"{API}/rigs/{rig['id']}", headers={"X-API-Key": env["keys"]["bob"]}).status_code == 204
+
+
 def test_same_file_again_is_the_same_rig(env):
     before = rig_dirs(env)
     resp = upload(env["client"], env["keys"]["alice"], env["blend"], name="renamed.blend", armature="Other")
