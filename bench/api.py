@@ -143,7 +143,8 @@ class MemoryWatch(threading.Thread):
 
 
 def hammer(base: str, headers: dict, job_id: str, clients: int, requests: int) -> list[float]:
-    """C clients x Q sequential GET /jobs/{id}; latencies in seconds (errors raise)."""
+    """C clients x Q sequential GET /jobs/{id}; latencies in seconds (errors raise). The last item of the list
+    returned is the wall time of the whole run (so requests / wall = throughput)."""
     lat: list[float] = []
     lock = threading.Lock()
     errors: list[str] = []
@@ -160,13 +161,15 @@ def hammer(base: str, headers: dict, job_id: str, clients: int, requests: int) -
                     lat.append(dt)
 
     threads = [threading.Thread(target=one) for _ in range(clients)]
+    t0 = time.perf_counter()
     for th in threads:
         th.start()
     for th in threads:
         th.join()
+    wall = time.perf_counter() - t0
     if errors:
         raise SystemExit(f"GET /jobs/{{id}} failed {len(errors)} times, e.g. {errors[0]}")
-    return lat
+    return [*lat, wall]
 
 
 def main(argv=None) -> int:
@@ -236,7 +239,9 @@ def main(argv=None) -> int:
 
             shutil.rmtree(tmp, ignore_errors=True)
 
-    lat = sorted(result.get("lat", []))
+    lat_wall = result.get("lat", [])
+    lat, wall = sorted(lat_wall[:-1]), (lat_wall[-1] if lat_wall else float("nan"))
+    idle_lat, idle_wall = idle_lat[:-1], idle_lat[-1]
     q = statistics.quantiles(lat, n=100) if len(lat) >= 2 else [float("nan")] * 99
     n_done = len(anim.get("frames", []))
     print()
@@ -247,11 +252,12 @@ def main(argv=None) -> int:
     print(f"| POST /jobs (upload + decode {args.frames} frames) | {t_post:.2f} s |")
     print(f"| job end to end (POST /jobs to `done`: {done}) | {t_done:.1f} s |")
     print(f"| frames fitted / s, end to end | {n_done / t_done:.3f} ({n_done} frames in the animation) |")
-    print(f"| GET /jobs/{{id}}: {len(lat)} requests from {args.clients} clients, p50 / p95 / max | "
-          f"{1e3 * q[49]:.1f} / {1e3 * q[94]:.1f} / {1e3 * lat[-1]:.1f} ms |" if lat else "| GET latency | n/a |")
+    print(f"| GET /jobs/{{id}} during the job: {len(lat)} requests from {args.clients} clients, p50 / p95 / max "
+          f"(throughput) | {1e3 * q[49]:.1f} / {1e3 * q[94]:.1f} / {1e3 * lat[-1]:.1f} ms ({len(lat) / wall:.0f} req/s) |"
+          if lat else "| GET latency | n/a |")
     iq = statistics.quantiles(sorted(idle_lat), n=100)
-    print(f"| the same after the job (no fitting running), p50 / p95 / max | "
-          f"{1e3 * iq[49]:.1f} / {1e3 * iq[94]:.1f} / {1e3 * max(idle_lat):.1f} ms |")
+    print(f"| the same after the job (no fitting running), p50 / p95 / max (throughput) | "
+          f"{1e3 * iq[49]:.1f} / {1e3 * iq[94]:.1f} / {1e3 * max(idle_lat):.1f} ms ({len(idle_lat) / idle_wall:.0f} req/s) |")
     for role, rss in sorted(watch.peak.items()):
         print(f"| peak RSS {role} | {rss / 2**20:.0f} MiB |")
     return 0 if done and done.get("state") == "completed" and n_done == args.frames else 1

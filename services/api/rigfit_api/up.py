@@ -16,7 +16,8 @@ doubling to 30 s; back to 1 s after it ran 30 s); the broker or the api exiting 
 one-line error (exit 1). Ctrl-C / SIGTERM stops the api, then the trainer (it requeues its frame in flight),
 then the renderers, then the broker, each SIGTERM with a timeout, then SIGKILL; exit 0. A second Ctrl-C
 kills what is left at once. Children are in their own session (the terminal's Ctrl-C reaches only `up`, which
-stops them in order) and get SIGTERM if `up` itself dies (Linux PR_SET_PDEATHSIG).
+stops them in order) and get SIGTERM if `up` itself dies (Linux PR_SET_PDEATHSIG). Renderers and trainers
+run at nice +5 (BATCH_NICE), so on a busy machine the gateway and the broker still answer at once.
 """
 
 from __future__ import annotations
@@ -78,6 +79,15 @@ def _say(text: str) -> None:
         print(text, flush=True)
     except (OSError, ValueError):
         pass
+
+
+BATCH_NICE = 5  # renderers and trainers yield the CPU to the gateway and broker (answers stay quick under load)
+
+
+def _batch_child() -> None:  # runs in a renderer / trainer between fork and exec
+    _pdeathsig()
+    with contextlib.suppress(OSError):
+        os.nice(BATCH_NICE)
 
 
 def _pdeathsig() -> None:  # runs in the child between fork and exec
@@ -152,7 +162,8 @@ class Stack:
     def spawn(self, child: Child) -> None:
         child.proc = subprocess.Popen(self._command(child), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                       stderr=subprocess.STDOUT, env=self.env, start_new_session=True,
-                                      preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None)
+                                      preexec_fn=(_batch_child if child.kind in ("renderer", "trainer") else _pdeathsig)
+                                      if sys.platform.startswith("linux") else None)
         child.started_at, child.restart_at = time.monotonic(), None
         child.pump = threading.Thread(target=self._pump, args=(child, child.proc), name=f"out-{child.name}",
                                       daemon=True)
