@@ -105,6 +105,19 @@ class ImpactNode(_Open):
     children: list["ImpactNode"] = Field(default_factory=list)
 
 
+class RigModelCheck(_Open):
+    """How well `rig_model.npz` (linear blend skinning + shape keys) reproduces Blender's evaluated mesh.
+
+    exact: no unsupported feature was found and max_error <= tolerance on random poses (the renderer's
+    rig_model_export: tolerance = max(1e-6 m, 1e-5 face heights)); reason: what the model cannot reproduce.
+    """
+
+    exact: bool
+    max_error: float  # metres, max over checked poses and vertices of |blender - model|
+    tolerance: float | None = None
+    reason: str | None = None
+
+
 class Registration(_Open):
     format: Literal["rigfit.registration/1"] = FORMAT
     rig: RigInfo
@@ -115,7 +128,7 @@ class Registration(_Open):
     shape_keys: list[ShapeKey]
     camera: Camera
     render: RenderSettings
-    rig_model: dict | None = None
+    rig_model: RigModelCheck | None = None
     warnings: list[str] = Field(default_factory=list)
     impact_tree: ImpactNode | None = None
 

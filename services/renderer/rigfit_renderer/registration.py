@@ -12,6 +12,7 @@ import logging
 import math
 import re
 import tempfile
+import time
 from difflib import get_close_matches
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import (
-    Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, SearchSpace, ShapeKey,
+    Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, RigModelCheck, SearchSpace, ShapeKey,
 )
 
 from . import geometry, naming, search_space
@@ -109,6 +110,23 @@ def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> Impac
         parent = next((a for a in tree.ancestors(c) if a in nodes), None)
         (nodes[parent] if parent else root).children.append(nodes[c])
     return root
+
+
+def _rig_model(out: Path, reg: Registration) -> None:
+    """Export rig_model.npz from the loaded scene, check it against Blender, record it in registration.json."""
+    from .rig_model_export import export_and_check
+
+    t0 = time.perf_counter()
+    try:
+        reg.rig_model = export_and_check(out, reg)
+    except Exception as e:  # noqa: BLE001 - the model is an optional accelerator: never fail a registration
+        log.exception("rig model export failed")
+        reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=f"export failed: {e}"[:300])
+    if not reg.rig_model.exact:
+        reg.warnings.append(f"rig model not exact (render-only fitting methods): {reg.rig_model.reason}")
+    log.info("rig model: exact=%s max_error=%.3g m (%.2f s)", reg.rig_model.exact, reg.rig_model.max_error,
+             time.perf_counter() - t0)
+    reg.save(out)
 
 
 def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
@@ -239,6 +257,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
 
     engine = BlenderEngine()
     engine.load(out)
+    _rig_model(out, reg)
     write_png(out / "neutral.png", engine.render_pose(Pose()))
     layers = []
     for c in facial:
