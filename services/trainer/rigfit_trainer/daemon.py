@@ -154,6 +154,8 @@ class Trainer:
         method_options = dict(opts.method_options)
         if opts.method == "approximator":
             method_options.setdefault("impact_tree", rig.reg.impact_tree)
+        if opts.method == "flow":
+            method_options.setdefault("reg_dir", str(self.data / claim.reg_path))
         try:
             method = load_method(opts.method, method_options)
         except (ValueError, TypeError) as e:

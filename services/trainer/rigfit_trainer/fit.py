@@ -19,6 +19,7 @@ import numpy as np
 
 from rigfit_proto.bundle import bundle_id
 from rigfit_proto.client import RenderPool
+from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
@@ -82,7 +83,12 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
     method_options = dict(options.method_options)
     if options.method == "approximator":  # controls in impact-tree order: parents before children
         method_options.setdefault("impact_tree", reg.impact_tree)
-    method = load_method(options.method, method_options)
+    if options.method == "flow":  # it solves through the registration's rig model
+        method_options.setdefault("reg_dir", str(reg_dir))
+    try:
+        method = load_method(options.method, method_options)
+    except ValueError as e:
+        raise RigfitError(f"method {options.method}: {e}") from None
     (neutral_img,) = render([space.neutral()])
     out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
            "fps": fps, "start_frame": start_frame, "frames": [],

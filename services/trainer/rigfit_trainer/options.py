@@ -18,7 +18,7 @@ from rigfit_proto.pose import validation_summary
 
 from .methods.base import Budget
 
-METHODS = ("approximator", "cmaes", "autoencoder")
+METHODS = ("approximator", "cmaes", "autoencoder", "flow")
 DEFAULT_METHOD = "approximator"
 DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
 
