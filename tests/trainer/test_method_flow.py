@@ -25,6 +25,7 @@ from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import flow
 from rigfit_trainer.methods.base import Budget
 from rigfit_trainer.params import ControlSpace
+from trainer_helpers import jaw_open_gt
 
 cv2.setNumThreads(1)
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
@@ -73,10 +74,7 @@ def test_real_fit_of_an_opened_jaw(registered, tmp_path):
     folder = registered("sample")
     reg = Registration.load(folder)
     space = ControlSpace(reg)
-    j = space.names.index("jaw")
-    lo, hi = reg.control("jaw").search_space.rotation_euler_deg[0]
-    gt = space.neutral()
-    gt[j, 3] = (0.8 * hi - lo) / (hi - lo)
+    gt = jaw_open_gt(reg, space)
     with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
         rig = pool.add_rig(folder)
 
@@ -95,5 +93,5 @@ def test_real_fit_of_an_opened_jaw(registered, tmp_path):
     run_python(["-m", "rigfit_renderer.metric", folder, poses, tmp_path / "faces.npz"], timeout=120)
     m = ratios_from_npz(tmp_path / "faces.npz", fit=2, gt=1, neutral=0)
     print(f"flow: loss {res.loss:.5f} (neutral {neutral_loss:.5f}), {res.renders} renders, {seconds:.1f} s, "
-          f"ratio2d {m['ratio2d']:.3f}, ratio3d {m['ratio3d']:.3f}, jaw u {res.u[j, 3]:.3f} (GT {gt[j, 3]:.3f})")
+          f"ratio2d {m['ratio2d']:.3f}, ratio3d {m['ratio3d']:.3f}, jaw u {res.u[space.names.index('jaw'), 3]:.3f} (GT {gt[space.names.index('jaw'), 3]:.3f})")
     assert m["ratio2d"] < 0.3, m

@@ -27,6 +27,7 @@ from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import approximator, cmaes
 from rigfit_trainer.methods.base import Budget
 from rigfit_trainer.params import ControlSpace
+from trainer_helpers import jaw_open_gt
 
 cv2.setNumThreads(1)  # tiny images; leave the 2 cores to the Blender workers
 METHODS = {"approximator": approximator.Method, "cmaes": cmaes.Method}
@@ -221,10 +222,7 @@ def sample_fit(registered):
     folder = registered("sample")
     reg = Registration.load(folder)
     space = ControlSpace(reg)
-    j = space.names.index("jaw")
-    lo, hi = reg.control("jaw").search_space.rotation_euler_deg[0]
-    gt = space.neutral()
-    gt[j, 3] = (0.8 * hi - lo) / (hi - lo)  # jaw opened: rotation about local X near the top of its range
+    gt = jaw_open_gt(reg, space)
     with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
         rig = pool.add_rig(folder)
 
