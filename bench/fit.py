@@ -12,7 +12,8 @@ ONE LocalPool(workers=2), then every method fits every target from the neutral p
 function is the pool (space.to_poses, batches of <= 256 split over the workers).
 
 Methods: `neutral` (fit = the neutral pose) and `oracle` (fit = the GT pose) are pseudo-methods, measured like
-any other (their 1 and 0 are computed, not written in); any other NAME is `rigfit_trainer.methods.NAME.Method`
+any other (their 1 and 0 are computed, not written in); any other NAME is `rigfit_trainer.methods.NAME.Method`, built as `rigfit fit` builds it
+(`rigfit_trainer.fit.method_for`: the approximator gets the impact tree, flow the registration folder)
 (skipped with a note if the module is missing). Fitted poses are evaluated through
 `python -m rigfit_renderer.metric` (face vertices) in batches; per frame: ratio2d, ratio3d, abs3d_pct
 (rigfit_renderer.metric.frame_metrics), seconds, renders. Results are appended to --out (JSONL) keyed by
@@ -40,6 +41,7 @@ import targets  # noqa: E402  (bench/targets.py)
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
+from rigfit_trainer.fit import method_for  # noqa: E402  (the options `rigfit fit` gives each method)
 from rigfit_trainer.methods.base import Budget  # noqa: E402
 from rigfit_trainer.params import ControlSpace  # noqa: E402
 
@@ -128,7 +130,7 @@ class RigRun:
         return img
 
 
-def fit_one(run: RigRun, method: str, cls, i: int, kind: str, budget: Budget) -> dict:
+def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict:
     """Fit GT i's target of `kind`; returns the row without its metric (fit pose in "pose")."""
     g = run.gts[i]
     if method == "neutral":
@@ -138,7 +140,7 @@ def fit_one(run: RigRun, method: str, cls, i: int, kind: str, budget: Budget) ->
     target = run.target(i, kind)
     render = lambda us: run.render_poses(run.space.to_poses(us))  # noqa: E731
     t0 = time.monotonic()
-    res = cls().fit(target, run.space, render, budget, init=run.space.neutral())
+    res = method_for(method, {}, run.reg, run.reg_dir).fit(target, run.space, render, budget, init=run.space.neutral())
     return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders),
             "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations)}
 
@@ -247,7 +249,7 @@ def main(argv=None) -> int:
                         try:
                             if args.save_targets:
                                 run.target(i, kind)
-                            pending.append(({**base, **fit_one(run, method, classes[method], i, kind, args.budget)}, i))
+                            pending.append(({**base, **fit_one(run, method, i, kind, args.budget)}, i))
                         except Exception as e:  # noqa: BLE001 - record it, go on with the next frame
                             failed += 1
                             traceback.print_exc()

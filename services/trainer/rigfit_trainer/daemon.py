@@ -36,7 +36,7 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
-from .fit import load_method, start_point
+from .fit import method_for, start_point
 from .options import OptionError, parse_options
 from .params import ControlSpace
 
@@ -151,15 +151,10 @@ class Trainer:
         if claim.prev_result and claim.prev_result.get("bones"):
             prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness)
         init = start_point(space, render, target, prev, rig.neutral[key])
-        method_options = dict(opts.method_options)
-        if opts.method == "approximator":
-            method_options.setdefault("impact_tree", rig.reg.impact_tree)
-        if opts.method == "flow":
-            method_options.setdefault("reg_dir", str(self.data / claim.reg_path))
         try:
-            method = load_method(opts.method, method_options)
-        except (ValueError, TypeError) as e:
-            raise FrameFailed(f"method {opts.method}: {e}") from None
+            method = method_for(opts.method, opts.method_options, rig.reg, self.data / claim.reg_path)
+        except RigfitError as e:
+            raise FrameFailed(str(e)) from None
         res = method.fit(target, space, render, opts.to_budget(), init=init, stop=halt)
         pose = space.to_pose(res.u, opts.expressiveness)
         result = {"source": claim.source, "loss": res.loss, "confidence": None, "flags": [],

@@ -36,6 +36,21 @@ def load_method(name: str, options: dict):
     return module.Method(**options)
 
 
+def method_for(name: str, options: dict, reg: Registration, reg_dir: str | Path):
+    """The method `name` for a registration: its options plus what the method takes from the registration
+    (approximator: the impact tree, for its control order; flow: the folder, for the rig model). Raises
+    RigfitError (naming the method) when the method refuses its options or the rig."""
+    options = dict(options)
+    if name == "approximator":  # controls in impact-tree order: parents before children
+        options.setdefault("impact_tree", reg.impact_tree)
+    if name == "flow":  # it solves through the registration's rig model
+        options.setdefault("reg_dir", str(reg_dir))
+    try:
+        return load_method(name, options)
+    except (ValueError, TypeError) as e:
+        raise RigfitError(f"method {name}: {e}") from None
+
+
 def start_point(space: ControlSpace, render, target: np.ndarray, prev: np.ndarray | None,
                 neutral_img: np.ndarray) -> np.ndarray:
     """Where a frame's fit starts: the previous frame's fit `prev` (a warm start), unless it is None, neutral,
@@ -80,15 +95,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
         return [img for batch in pool.render_batches(rig, chunks) for img in batch]
 
-    method_options = dict(options.method_options)
-    if options.method == "approximator":  # controls in impact-tree order: parents before children
-        method_options.setdefault("impact_tree", reg.impact_tree)
-    if options.method == "flow":  # it solves through the registration's rig model
-        method_options.setdefault("reg_dir", str(reg_dir))
-    try:
-        method = load_method(options.method, method_options)
-    except ValueError as e:
-        raise RigfitError(f"method {options.method}: {e}") from None
+    method = method_for(options.method, options.method_options, reg, reg_dir)
     (neutral_img,) = render([space.neutral()])
     out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
            "fps": fps, "start_frame": start_frame, "frames": [],
