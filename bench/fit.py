@@ -12,9 +12,9 @@ ONE LocalPool(workers=2), then every method fits every target from the neutral p
 function is the pool (space.to_poses, batches of <= 256 split over the workers).
 
 Methods: `neutral` (fit = the neutral pose) and `oracle` (fit = the GT pose) are pseudo-methods, measured like
-any other (their 1 and 0 are computed, not written in); any other NAME is `rigfit_trainer.methods.NAME.Method`, built as `rigfit fit` builds it
-(`rigfit_trainer.fit.method_for`: the approximator gets the impact tree, flow the registration folder)
-(skipped with a note if the module is missing). Fitted poses are evaluated through
+any other (their 1 and 0 are computed, not written in); any other NAME is `rigfit_trainer.methods.NAME.Method`,
+built as `rigfit fit` builds it (`rigfit_trainer.fit.method_for`: the approximator gets the impact tree, flow
+the registration folder), skipped with a note if the module is missing. Fitted poses are evaluated through
 `python -m rigfit_renderer.metric` (face vertices) in batches; per frame: ratio2d, ratio3d, abs3d_pct
 (rigfit_renderer.metric.frame_metrics), seconds, renders. Results are appended to --out (JSONL) keyed by
 (rig, method, kind, expression, seed): a rerun skips keys already there. The table covers exactly this run's
