@@ -148,7 +148,10 @@ def test_losses_are_the_thesis_equations():
 
 def test_encoder_gradient_reaches_only_through_the_decoder_image():
     """R is Blender's image (a constant): with F detached, the image term gives t2 no gradient."""
-    T, R = torch.rand(1, 1, 8, 8), torch.rand(1, 1, 8, 8)
+    # T above (F + R)/2 everywhere, so the signs of |T - (F + R)/2| agree and cannot cancel in the gradient
+    gen = torch.Generator().manual_seed(0)
+    R = torch.rand(1, 1, 8, 8, generator=gen)
+    T = R / 2 + 0.5 + torch.rand(1, 1, 8, 8, generator=gen)
     t2 = torch.full((1, 4), 0.5, requires_grad=True)
     Fi = t2.sum() * torch.ones(1, 1, 8, 8) / 8
     loss, _ = encoder_loss(T, Fi, R, t2.detach(), t2)
