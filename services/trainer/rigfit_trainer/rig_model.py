@@ -51,6 +51,9 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ], -2)
 
 
+DENSE_MAX = 1 << 24  # vertices x bones up to which the weights are also kept as a dense matrix (128 MiB float64)
+
+
 class TorchRigModel(torch.nn.Module):
     """forward(u (B, C, 6), shape_keys (B, S) or None) -> world vertices (B, V, 3); project(world) -> pixels."""
 
@@ -108,6 +111,13 @@ class TorchRigModel(torch.nn.Module):
         self.register_buffer("w", t(model.weight_value[rows]), persistent=False)
         self.register_buffer("w_rest", t(1.0 - model.weight_value[rows].sum(axis=1)), persistent=False)
         self.register_buffer("w_idx", torch.as_tensor(model.weight_index[rows], device=self.device), persistent=False)
+        # the same weights as a dense (V, bones) matrix when it is small: the blend is then one matmul (much
+        # faster than the gather for the large batches of a Jacobian)
+        dense = None
+        if len(rows) * nb <= DENSE_MAX:
+            dense = torch.zeros(len(rows), nb, dtype=dtype, device=self.device)
+            dense.scatter_add_(1, self.w_idx, self.w)
+        self.register_buffer("w_dense", dense, persistent=False)
         self.register_buffer("arm", t(model.armature_world), persistent=False)
 
     # -- parameters -> bone matrices ----------------------------------------------------------------
@@ -144,18 +154,26 @@ class TorchRigModel(torch.nn.Module):
         return skin
 
     # -- the mesh ---------------------------------------------------------------------------------------
-    def forward(self, u: torch.Tensor, shape_keys: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, u: torch.Tensor, shape_keys: torch.Tensor | None = None,
+                rows: np.ndarray | torch.Tensor | None = None) -> torch.Tensor:
+        """World positions (B, V, 3) of this model's vertices, or of `rows` (indices into them) only."""
         u = torch.as_tensor(u, dtype=self.dtype, device=self.device)
         if u.dim() == 2:
             u = u[None]
+        sel = slice(None) if rows is None else torch.as_tensor(np.asarray(rows, np.int64), device=self.device)
         skin = self.skin_matrices(u)  # (B, nb, 4, 4)
-        p = self.p_arm.expand(u.shape[0], -1, -1)
+        p = self.p_arm[sel].expand(u.shape[0], -1, -1)
         if shape_keys is not None and self.key_delta.shape[0]:
             sk = torch.as_tensor(shape_keys, dtype=self.dtype, device=self.device).reshape(u.shape[0], -1)
-            p = p + torch.einsum("bs,svi->bvi", sk - self.key_neutral, self.key_delta)
-        m = skin[:, self.w_idx, :3, :]  # (B, V, K, 3, 4)
-        blend = torch.einsum("vk,bvkij->bvij", self.w, m)
-        q = torch.einsum("bvij,bvj->bvi", blend[..., :3], p) + blend[..., 3] + self.w_rest[:, None] * p
+            p = p + torch.einsum("bs,svi->bvi", sk - self.key_neutral, self.key_delta[:, sel])
+        if self.w_dense is not None:  # (V, nb) x (B, nb, 12) -> (B, V, 3, 4)
+            nb = skin.shape[1]
+            blend = torch.einsum("vn,bnk->bvk", self.w_dense[sel], skin[:, :, :3, :].reshape(u.shape[0], nb, 12))
+            blend = blend.reshape(u.shape[0], -1, 3, 4)
+        else:
+            m = skin[:, self.w_idx[sel], :3, :]  # (B, V, K, 3, 4)
+            blend = torch.einsum("vk,bvkij->bvij", self.w[sel], m)
+        q = torch.einsum("bvij,bvj->bvi", blend[..., :3], p) + blend[..., 3] + self.w_rest[sel][:, None] * p
         return q @ self.arm[:3, :3].T + self.arm[:3, 3]
 
     def project(self, world: torch.Tensor, camera: dict | None = None) -> torch.Tensor:

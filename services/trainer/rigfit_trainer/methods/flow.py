@@ -110,47 +110,24 @@ class _Setup:
         pts = rest[rough] if rough.sum() > 3 else rest
         self.face_height = float(max(np.ptp(pts[:, 2]), np.ptp(pts, axis=0).max(), 1e-9))
         self._moved = moved
-        self.model = model
         self.space = space
-        self._face_models: dict = {}
 
     def rows(self, tol: float) -> np.ndarray:
         return np.flatnonzero(self._moved > tol * self.face_height)
 
-    def face_model(self, tol: float):
-        from rigfit_trainer.rig_model import TorchRigModel
+    def face_rows(self, tol: float) -> np.ndarray:
+        """Rows of the vertices some control moves by more than tol face heights (ValueError if none)."""
+        rows = self.rows(tol)
+        if not len(rows):
+            raise ValueError("method flow: no control moves any vertex (no face vertices)")
+        return rows
 
-        if tol not in self._face_models:
-            rows = self.rows(tol)
-            if not len(rows):
-                raise ValueError("method flow: no control moves any vertex (no face vertices)")
-            self._face_models[tol] = (rows, TorchRigModel(self.model, self.space, camera=self.camera, vertices=rows))
-        return self._face_models[tol]
-
-    def vertex_fn(self, rows_sel: np.ndarray):
-        """A fast batched u (B, C, 6) -> pixels (B, n, 2) of the full-model rows `rows_sel`: the same linear
-        blend skinning as TorchRigModel.forward (no shape keys), with a dense (n, bones) weight matrix so the
-        blend is one matmul (the gather of TorchRigModel is slow for Jacobian batches)."""
+    def pixels(self, us: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """u (B, C, 6) -> pixels (B, n, 2) of the vertex rows `rows` (no shape keys, no gradient)."""
         import torch
 
-        fm = self.full
-        sel = torch.as_tensor(np.asarray(rows_sel, np.int64))
-        nb = fm.local.shape[0]
-        wd = torch.zeros(len(sel), nb, dtype=fm.dtype)
-        wd.scatter_add_(1, fm.w_idx[sel], fm.w[sel])
-        p = fm.p_arm[sel]
-        w_rest = fm.w_rest[sel]
-
-        def pixels(us: np.ndarray) -> np.ndarray:
-            with torch.no_grad():
-                ut = torch.as_tensor(us, dtype=fm.dtype)
-                skin = fm.skin_matrices(ut)[:, :, :3, :].reshape(len(us), nb, 12)
-                blend = torch.einsum("vn,bnk->bvk", wd, skin).reshape(len(us), -1, 3, 4)
-                q = torch.einsum("bvij,vj->bvi", blend[..., :3], p) + blend[..., 3] + w_rest[:, None] * p
-                world = q @ fm.arm[:3, :3].T + fm.arm[:3, 3]
-                return fm.project(world).numpy()
-
-        return pixels
+        with torch.no_grad():
+            return self.full.project(self.full(torch.as_tensor(us, dtype=self.full.dtype), rows=rows)).numpy()
 
     def depth(self, world: np.ndarray) -> np.ndarray:
         """(N, 3) world -> (N,) distance in front of the camera (ORTHO and PERSP)."""
@@ -260,7 +237,7 @@ class Method:
         import torch
 
         o = self.options
-        rows, _ = s.face_model(o["face_tol"])
+        rows = s.face_rows(o["face_tol"])
         with torch.no_grad():
             world = s.full(torch.as_tensor(u[None]))[0]
             px_all = s.full.project(world).numpy()
@@ -304,8 +281,7 @@ class Method:
                mats: np.ndarray) -> np.ndarray:
         """Levenberg-Marquardt (Huber IRLS, prior toward u0) on the free parameters; returns the new u."""
         o = self.options
-        rows, _ = s.face_model(o["face_tol"])
-        fast = s.vertex_fn(rows[idx])
+        sel = s.face_rows(o["face_tol"])[idx]
         free = s.space.free
         fi = np.argwhere(free)
         x0 = u0[free].astype(np.float64)
@@ -317,7 +293,7 @@ class Method:
         def pixels(xs: np.ndarray) -> np.ndarray:  # (B, D) -> (B, n, 2) pixels of the selected vertices
             us = np.repeat(u[None], len(xs), axis=0)
             us[:, fi[:, 0], fi[:, 1]] = xs
-            return fast(us)
+            return s.pixels(us, sel)
 
         def rnorm(res: np.ndarray) -> np.ndarray:  # sqrt(r^T M r) per point
             return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
