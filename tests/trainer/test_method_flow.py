@@ -25,7 +25,7 @@ from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import flow
 from rigfit_trainer.methods.base import Budget
 from rigfit_trainer.params import ControlSpace
-from trainer_helpers import jaw_open_gt
+from trainer_helpers import jaw_open_scene
 
 cv2.setNumThreads(1)
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
@@ -69,18 +69,8 @@ def test_needs_an_exact_rig_model(registered, tmp_path):
 @needs_bpy
 def test_real_fit_of_an_opened_jaw(registered, tmp_path):
     from rigfit_renderer.metric import ratios_from_npz
-    from rigfit_trainer.local_pool import LocalPool
-
     folder = registered("sample")
-    reg = Registration.load(folder)
-    space = ControlSpace(reg)
-    gt = jaw_open_gt(reg, space)
-    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
-        rig = pool.add_rig(folder)
-
-        def render(us):
-            return pool.render(rig, space.to_poses(us))
-
+    with jaw_open_scene(folder) as (reg, space, render, gt):
         target, neutral_img = render([gt, space.neutral()])
         t0 = time.monotonic()
         res = flow.Method(reg_dir=str(folder), passes=29).fit(target, space, render, Budget(renders=30))

@@ -27,7 +27,7 @@ from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import approximator, cmaes
 from rigfit_trainer.methods.base import Budget
 from rigfit_trainer.params import ControlSpace
-from trainer_helpers import jaw_open_gt
+from trainer_helpers import jaw_open_scene
 
 cv2.setNumThreads(1)  # tiny images; leave the 2 cores to the Blender workers
 METHODS = {"approximator": approximator.Method, "cmaes": cmaes.Method}
@@ -217,18 +217,8 @@ HAS_METRIC = importlib.util.find_spec("rigfit_renderer.metric") is not None
 @pytest.fixture(scope="module")
 def sample_fit(registered):
     """(folder, registration, space, render, target, gt u) with the pool running for the whole module."""
-    from rigfit_trainer.local_pool import LocalPool
-
     folder = registered("sample")
-    reg = Registration.load(folder)
-    space = ControlSpace(reg)
-    gt = jaw_open_gt(reg, space)
-    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
-        rig = pool.add_rig(folder)
-
-        def render(us):
-            return pool.render(rig, space.to_poses(us))
-
+    with jaw_open_scene(folder) as (reg, space, render, gt):
         (target,) = render([gt])
         yield folder, reg, space, render, target, gt
 

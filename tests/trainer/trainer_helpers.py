@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 import numpy as np
 
 from rigfit_proto.registration import Registration
@@ -15,3 +18,21 @@ def jaw_open_gt(reg: Registration, space: ControlSpace, frac: float = 0.8) -> np
     gt = space.neutral()
     gt[j, 3] = (frac * hi - lo) / (hi - lo)
     return gt
+
+
+@contextlib.contextmanager
+def jaw_open_scene(folder: Path):
+    """(registration, space, render, gt) of a registration folder with the jaw-open ground truth, rendering
+    through an embedded pool of 2 workers that lives as long as the context."""
+    from rigfit_trainer.local_pool import LocalPool
+
+    reg = Registration.load(folder)
+    space = ControlSpace(reg)
+    gt = jaw_open_gt(reg, space)
+    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
+        rig = pool.add_rig(folder)
+
+        def render(us):
+            return pool.render(rig, space.to_poses(us))
+
+        yield reg, space, render, gt

@@ -53,6 +53,14 @@ def check_options(options: dict, defaults: dict) -> dict:
     return {**defaults, **options}
 
 
+def require_positive_int(options: dict, *keys: str) -> None:
+    """ValueError naming the first of `keys` whose value is not a positive integer (a whole float counts)."""
+    for key in keys:
+        v = options[key]
+        if int(v) != v or v < 1:
+            raise ValueError(f"{key} must be a positive integer, got {v!r}")
+
+
 def score(tracker: Tracker, goal: np.ndarray, us: list[np.ndarray]) -> list[float]:
     """Render `us` in one batch (cut to the renders left in the budget), return their pixel losses against
     the prepared `goal` and offer each to the tracker. May return fewer losses than `us` (budget)."""
@@ -109,8 +117,7 @@ class Method:
     def __init__(self, **options):
         self.options = check_options(options, DEFAULTS)
         o = self.options
-        if int(o["passes"]) != o["passes"] or o["passes"] < 1:
-            raise ValueError(f"passes must be a positive integer, got {o['passes']!r}")
+        require_positive_int(o, "passes")
         if not 0 < o["start_interval"] <= 1:
             raise ValueError(f"start_interval must be in (0, 1], got {o['start_interval']!r}")
         if not 0 < o["min_step"] <= 1:

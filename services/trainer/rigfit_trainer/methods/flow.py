@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from rigfit_trainer.imaging import pixel_loss, prepare
-from rigfit_trainer.methods.approximator import check_options, start_point
+from rigfit_trainer.methods.approximator import check_options, require_positive_int, start_point
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
 from rigfit_trainer.params import ControlSpace
 
@@ -212,10 +212,7 @@ class Method:
     def __init__(self, **options):
         self.options = check_options(options, DEFAULTS)
         o = self.options
-        if int(o["passes"]) != o["passes"] or o["passes"] < 1:
-            raise ValueError(f"passes must be a positive integer, got {o['passes']!r}")
-        if int(o["lm_iters"]) != o["lm_iters"] or o["lm_iters"] < 1:
-            raise ValueError(f"lm_iters must be a positive integer, got {o['lm_iters']!r}")
+        require_positive_int(o, "passes", "lm_iters")
         if o["dis_preset"] not in PRESETS:
             raise ValueError(f"dis_preset must be one of {', '.join(PRESETS)}, got {o['dis_preset']!r}")
         if int(o["max_points"]) != o["max_points"] or o["max_points"] < 3:
