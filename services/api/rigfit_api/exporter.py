@@ -26,11 +26,12 @@ import threading
 import uuid
 from pathlib import Path
 
+from rigfit_proto.errors import child_error
 from rigfit_proto.bundle import BundleError, bundle_id
 from rigfit_trainer.options import DEFAULT_METHOD
 
 from .errors import ApiError, ConflictError, Unprocessable
-from .registrar import child_env, one_line_error
+from .registrar import child_env
 from .settings import Settings
 from .store import Store
 from .store.models import Job, Rig
@@ -145,7 +146,7 @@ def export_file(settings: Settings, store: Store, job: Job, fmt: str) -> Path:
             if proc.returncode != 0 or not tmp_out.is_file():
                 log.info("export of job %s to %s failed: %s", job.id, fmt, proc.stderr[-2000:])
                 raise Unprocessable(f"export to {fmt} failed: "
-                                    f"{one_line_error(proc.stderr, f'exit {proc.returncode}')}", "export_failed")
+                                    f"{child_error(proc.stderr, f'exit {proc.returncode}')}", "export_failed")
             os.replace(tmp_out, out)
         finally:
             shutil.rmtree(work, ignore_errors=True)

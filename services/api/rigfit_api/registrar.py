@@ -27,6 +27,7 @@ from pathlib import Path
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
+from rigfit_proto.errors import child_error
 from rigfit_proto.registration import Registration
 
 from .errors import ApiError, ConflictError, Unprocessable
@@ -40,7 +41,6 @@ log = logging.getLogger("rigfit_api")
 RIG_SUFFIXES = (".blend", ".fbx", ".glb", ".gltf", ".vrm", ".zip")
 REGISTER_CONCURRENCY = 2
 _slots = threading.BoundedSemaphore(REGISTER_CONCURRENCY)
-ERROR_PREFIX = "rigfit: error: "
 
 
 def rigfit_executable() -> str:
@@ -51,15 +51,6 @@ def rigfit_executable() -> str:
 def child_env() -> dict[str, str]:
     """The environment for rigfit subprocesses: ours without RIGFIT_* (only explicit flags may count)."""
     return {k: v for k, v in os.environ.items() if not k.startswith("RIGFIT_")}
-
-
-def one_line_error(stderr: str, fallback: str) -> str:
-    """The CLI's one-line error (`rigfit: error: ` removed), else the last line of stderr, else fallback."""
-    lines = [ln.strip() for ln in (stderr or "").splitlines() if ln.strip()]
-    for ln in reversed(lines):
-        if ln.startswith(ERROR_PREFIX):
-            return ln[len(ERROR_PREFIX):][:500]
-    return (f"{fallback}: {lines[-1][:300]}" if lines else fallback)
 
 
 def check_options(options: dict[str, str]) -> None:
@@ -95,7 +86,7 @@ def _run_register(upload: Path, reg: Path, options: dict[str, str], timeout_s: f
             raise ApiError(503, "registrar_unavailable", f"cannot run {rigfit_executable()}: {e.strerror or e}") from None
     if proc.returncode != 0:
         log.info("rigfit register failed (exit %s): %s", proc.returncode, proc.stderr[-2000:])
-        raise Unprocessable(one_line_error(proc.stderr, f"registration failed (exit {proc.returncode})"), "rig_invalid")
+        raise Unprocessable(child_error(proc.stderr, f"registration failed (exit {proc.returncode})"), "rig_invalid")
     try:
         Registration.load(reg)
         return json.loads((reg / "registration.json").read_text(encoding="utf-8"))

@@ -15,7 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from rigfit_proto.errors import RigfitError
+from rigfit_proto.errors import RigfitError, child_error
 from rigfit_proto.registration import FILENAME, Registration
 
 from .fit import FitOutcome, fit_frames
@@ -36,7 +36,7 @@ def _registration(src: Path, stack: contextlib.ExitStack) -> Path:
     folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rigfit-fit-reg-")))
     proc = subprocess.run([_rigfit(), "register", str(src), "--out", str(folder)], capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RigfitError((proc.stderr.strip().splitlines() or ["registration failed"])[-1].removeprefix("rigfit: error: "))
+        raise RigfitError(child_error(proc.stderr, "registration failed"))
     return folder
 
 
@@ -51,7 +51,7 @@ def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
         proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.export", str(reg_dir), str(anim), str(out)],
                               capture_output=True, text=True)
         if proc.returncode != 0:
-            msg = (proc.stderr.strip().splitlines() or ["export failed"])[-1].removeprefix("rigfit: error: ")
+            msg = child_error(proc.stderr, "export failed")
             raise RigfitError(f"export to {out.name} failed: {msg}")
 
 
