@@ -1,44 +1,49 @@
-"""Method "flow": dense optical flow to the target, a robust Levenberg-Marquardt solve through the rig model,
-render-in-the-loop refinement (issue 6, item 2; a first working version).
+"""Method "flow": dense optical flow to the target, a robust Gauss-Newton solve through the rig model with
+a 2D stabilisation of the head, render-in-the-loop refinement (issue 6, items 2-4).
 
-    Method(reg_dir=folder, passes=3).fit(target, space, render, budget, init=u0)
+    Method(reg_dir=folder, passes=5).fit(target, space, render, budget, init=u0)
 
 Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true): the method
 receives only `space`, so the registration folder comes as the option `reg_dir` (fit.py / daemon.py pass it:
 `method_options.setdefault("reg_dir", str(folder))`). Without it, or for a rig whose model is not exact, the
 method refuses with ValueError (use "approximator").
 
-Per fit, from u = init (default neutral), rendered first (so the result is never worse than init):
+State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
+(p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
+target: the deepfake's head motion and the few pixels of shift of a damaged frame. The "view" is the render
+at u moved by S; every pixel loss compares the view with the target (so the result is never worse than init).
+Each pass:
 
-1. flow: the current render and the target go to gray, lightly blurred (`blur` sigma), and are normalised
-   photometrically (mean / std over their non-background pixels, mapped to 128 + 48 z); OpenCV DIS dense flow
-   from the render to the target, and back; a vertex whose forward-backward error exceeds
-   `fb_tol` px (+ 5% of its motion) is dropped.
-2. correspondences: the FACE vertices (those any free axis moves by > `face_tol` face heights, found once
-   per rig model by setting each free axis to 0 and to 1 from neutral) that are VISIBLE at the current u:
-   a point z-buffer of ALL vertices projected through the registered camera, on a grid of `vis_cell` px
-   cells (3x3 cell neighbourhood); a vertex is visible when its depth is within `vis_depth` face heights of
-   the frontmost there. Their pixels p (rig model, exact) give targets p + flow(p) (at most `max_points`,
-   an even subsample). Aperture: each residual r_i is measured as |r_i|_M = sqrt(r^T M_i r) with M_i =
-   T_i / (tr T_i + `aperture` * median tr T), T_i the structure tensor of the render at p_i (window
-   `tensor_sigma`): textureless skin weighs ~0 (its flow is ~0 whatever the motion), an edge constrains only
-   its normal direction (point-to-line), a corner both. Without it the sample rig stalls at ratio2d ~0.6.
-3. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
-       mean_i huber(|P_i(u) - target_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
-   (prior toward the START point: neutral for a single frame, the previous fit for a warm start), the
-   Jacobian by batched one-sided finite differences through the torch rig model, `lm_iters` iterations
-   (IRLS weights for the Huber loss, renewed each iteration).
-4. render the new estimate (1 render = 1 iteration of the Tracker), keep the best by pixel loss
-   (imaging.prepare + pixel_loss); if it is worse than the best, the next try is halfway between (a
-   backtrack); otherwise flow again from the new render. `passes` solves at most, or until the budget
-   ends, or until a solve moves no parameter by more than `min_step` ("converged").
+1. flow: the view and the target go to gray, lightly blurred (`blur` sigma), normalised over the whole
+   frame (mean / std: invariant to a global gain and offset, the colour damage of a deepfake); OpenCV DIS
+   dense flow from the view to the target and back; a vertex whose forward-backward error exceeds `fb_tol`
+   px (+ 5% of its motion) is dropped.
+2. correspondences at VISIBLE vertices (a point z-buffer of all vertices, `vis_cell` px cells, 3x3
+   neighbourhood, `vis_depth` face heights of depth tolerance): the FACE vertices (those any free axis moves
+   by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
+   residual r is measured as sqrt(r^T M r), M = T / (tr T + `aperture` * median tr T), T the view's
+   structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
+3. stabilise (`similarity` 1): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
+   jointly with the controls lets expressions leak into it; rigid vertices cannot smile. Rigs with fewer
+   than 20 usable rigid points solve S jointly instead (weak prior).
+4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
+       mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
+   on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
+   IRLS iterations on it); the next render measures what the linearisation missed. Optional
+   (`photometric` > 0, off by default): a photometric term through the rig model (the target's intensity at
+   each moved visible vertex against the view's where it was). Measured on the sample rig it recovers a pure
+   shift but moves the controls on textureless skin (ratio2d 0.65 / 1.0 against flow's 0.62 / 0.64), so it
+   stays off.
+5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
+   backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
+   `min_step` ("converged").
 
-Setup per (reg_dir, controls) is cached in the process (rig model, face vertices): the first fit of a rig
-pays it (sample rig: well under a second).
+`self.similarity` holds the S of the best fit (the head's 2D motion; not exported: `head_motion` is not
+supported yet). Setup per (reg_dir, controls) is cached in the process (rig model, face and rigid vertices).
 
-Limits (first version): no head motion, no shape keys, the solve trusts flow (damaged targets, lighting and
-texture differences are only what normalisation and the forward-backward check catch), point z-buffer
-visibility (sparse meshes can leak hidden vertices through gaps between cells).
+Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
+ratio2d 0.06 on the sample rig; with DIS flow 0.6); point z-buffer visibility (sparse meshes can leak hidden
+vertices through gaps between cells).
 """
 
 from __future__ import annotations
@@ -56,8 +61,8 @@ from rigfit_trainer.params import ControlSpace
 
 DEFAULTS = {
     "reg_dir": None,  # the registration folder (rig_model.npz, registration.json): fit.py / daemon.py pass it
-    "passes": 3,  # flow + solve + render rounds at most
-    "lm_iters": 15,  # Levenberg-Marquardt iterations per solve (no renders)
+    "passes": 5,  # flow + solve + render rounds at most
+    "lm_iters": 30,  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
     "huber": 1.0,  # px: robust loss threshold on the 2D reprojection residual
     "prior": 1e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
     "blur": 1.5,  # Gaussian sigma (px) before flow; 0: none
@@ -71,6 +76,10 @@ DEFAULTS = {
     "max_points": 1500,  # correspondences per solve at most (an even subsample of the valid ones)
     "aperture": 1.0,  # structure-tensor weighting of the residual (x its median trace); 0: plain 2D residual
     "tensor_sigma": 2.0,  # px: structure tensor window
+    "photometric": 0.0,  # weight of the photometric term (0: flow only)
+    "photo_blur": 1.5,  # px: extra Gaussian blur of the normalised images for the photometric term
+    "photo_huber": 0.5,  # robust threshold of the photometric residual (in px-like units)
+    "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> _Setup
@@ -111,6 +120,27 @@ class _Setup:
         self.face_height = float(max(np.ptp(pts[:, 2]), np.ptp(pts, axis=0).max(), 1e-9))
         self._moved = moved
         self.space = space
+        # the head's rigid vertices (no control moves them): what the similarity (stabilisation) is measured on
+        self.rigid = np.flatnonzero(moved <= 1e-6 * float(ext.max()))
+        # the similarity's centre and scale: the neutral face's pixel centroid and extent
+        face_px = self.full.project(torch.as_tensor(rest[rough] if rough.sum() > 3 else rest)[None]).numpy()[0]
+        self.centre = face_px.mean(axis=0)
+        self.scale_px = float(max(np.ptp(face_px, axis=0).max(), 1.0))
+
+    def warp(self, img: np.ndarray, sim: np.ndarray) -> np.ndarray:
+        """The image moved by the similarity (apply_similarity), uncovered pixels in the background colour."""
+        import cv2
+
+        if not np.any(sim):
+            return img
+        a, b = 1.0 + sim[2], sim[3]
+        lin = np.array([[a, -b], [b, a]])
+        off = self.centre + sim[:2] - lin @ self.centre  # p' = lin p + off, pixel centres at +0.5
+        off_cv = lin @ np.array([0.5, 0.5]) + off - 0.5  # the same map in cv2's coordinates (centres at 0)
+        m = np.hstack([lin, off_cv[:, None]]).astype(np.float64)
+        h, w = img.shape[:2]
+        return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                              borderValue=tuple(float(v) for v in self.background))
 
     def rows(self, tol: float) -> np.ndarray:
         return np.flatnonzero(self._moved > tol * self.face_height)
@@ -165,18 +195,23 @@ def setup_for(reg_dir, space: ControlSpace) -> _Setup:
     return _CACHE[key]
 
 
-def _normalised_gray(img: np.ndarray, background: np.ndarray, blur: float) -> np.ndarray:
-    """uint8 gray, blurred, mean / std normalised over the pixels that are not the background colour."""
+def _normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
+    """uint8 gray, blurred, mean / std normalised over the whole frame (invariant to a global gain and offset,
+    the colour / brightness damage of a deepfake: background pixels shift with the face, so they count)."""
     import cv2
 
     g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
     if blur and blur > 0:
         g = cv2.GaussianBlur(g, (0, 0), float(blur))
-    mask = np.abs(img.astype(np.float32) - background[None, None, :].astype(np.float32)).max(axis=2) > 6
-    if mask.sum() < 64:
-        mask = np.ones(g.shape, bool)
-    m, s = float(g[mask].mean()), float(g[mask].std())
+    m, s = float(g.mean()), float(g.std())
     return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
+
+
+def apply_similarity(sim: np.ndarray, pts: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) moved by the 2D similarity sim = (tx, ty, a, b): c + t + [[1+a, -b], [b, 1+a]] (p - c)."""
+    rel = pts - centre
+    a, b = 1.0 + sim[2], sim[3]
+    return centre + sim[:2] + np.stack([a * rel[:, 0] - b * rel[:, 1], b * rel[:, 0] + a * rel[:, 1]], 1)
 
 
 def _sample(field: np.ndarray, px: np.ndarray) -> np.ndarray:
@@ -185,7 +220,8 @@ def _sample(field: np.ndarray, px: np.ndarray) -> np.ndarray:
 
     mx = (px[:, 0] - 0.5).astype(np.float32).reshape(-1, 1)
     my = (px[:, 1] - 0.5).astype(np.float32).reshape(-1, 1)
-    return cv2.remap(field, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 2)
+    out = cv2.remap(field, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(len(px), field.shape[2] if field.ndim == 3 else 1)
 
 
 def visible(px: np.ndarray, depth: np.ndarray, shape: tuple[int, int], cell: float, tol: float) -> np.ndarray:
@@ -227,108 +263,200 @@ class Method:
             raise ValueError(f"fb_tol must be >= 0 or None, got {o['fb_tol']!r}")
 
     # -- one flow + solve -------------------------------------------------------------------------------
-    def _correspondences(self, s: _Setup, u: np.ndarray, img: np.ndarray, target: np.ndarray):
-        """(indices into the face rows of the visible face vertices with a consistent flow, their target
-        pixels (n, 2), their aperture weights M (n, 2, 2))."""
+    def _correspondences(self, s: _Setup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
+        """Flow from the current view (the render at u moved by the similarity `sim`) to the target, sampled at
+        visible vertices -> (face: indices into the face rows of those with a consistent flow, their flow
+        goals (n, 2) in the target, aperture weights M (n, 2, 2); rigid: the same for the head's vertices no
+        control moves, with their rig-model pixels before the similarity; photo: the photometric term's data
+        or None)."""
         import cv2
         import torch
 
         o = self.options
-        rows = s.face_rows(o["face_tol"])
         with torch.no_grad():
             world = s.full(torch.as_tensor(u[None]))[0]
-            px_all = s.full.project(world).numpy()
-        vis = visible(px_all, s.depth(world.numpy()), img.shape[:2], float(o["vis_cell"]),
-                      o["vis_depth"] * s.face_height)[rows]
-        a = _normalised_gray(img, s.background, o["blur"])
-        b = _normalised_gray(target, s.background, o["blur"])
+            q_all = s.full.project(world).numpy()
+        px_all = apply_similarity(sim, q_all, s.centre)
+        vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o["vis_cell"]),
+                          o["vis_depth"] * s.face_height)
+        a = _normalised_gray(view, o["blur"])
+        b = _normalised_gray(target, o["blur"])
         dis = cv2.DISOpticalFlow_create(PRESETS[o["dis_preset"]])
         fwd = dis.calc(a, b, None)
-        p = px_all[rows]
-        f = _sample(fwd, p)
-        ok = vis & np.isfinite(f).all(axis=1)
-        if o["fb_tol"]:
-            bwd = dis.calc(b, a, None)
-            back = _sample(bwd, p + f)
-            err = np.linalg.norm(f + back, axis=1)
-            ok &= err <= o["fb_tol"] + 0.05 * np.linalg.norm(f, axis=1)
-        # aperture: the structure tensor of the render at p; textureless points weigh ~0, edges constrain
-        # only their normal direction (point-to-line), corners both
+        bwd = dis.calc(b, a, None) if o["fb_tol"] else None
+        # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
+        # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
         ix, iy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
         sig = float(o["tensor_sigma"])
-        txx, txy, tyy = (cv2.GaussianBlur(t, (0, 0), sig) for t in (ix * ix, ix * iy, iy * iy))
-        t1 = _sample(np.dstack([txx, tyy]), p)
-        t2 = _sample(np.dstack([txy, txy]), p)[:, 0]
-        tens = np.stack([np.stack([t1[:, 0], t2], -1), np.stack([t2, t1[:, 1]], -1)], -2)  # (N, 2, 2)
-        tr = t1.sum(axis=1)
-        ok &= tr > 1e-12
-        idx = np.flatnonzero(ok)
-        if len(idx) > o["max_points"]:
-            idx = idx[np.linspace(0, len(idx) - 1, int(o["max_points"])).round().astype(np.int64)]
-        if o["aperture"] and len(idx):
-            c = float(np.median(tr[idx])) * float(o["aperture"])
-            mats = tens[idx] / (tr[idx] + c)[:, None, None]
-        else:
-            mats = np.broadcast_to(np.eye(2), (len(idx), 2, 2)).copy()
-        self.last = {"points": len(idx), "visible": int(vis.sum())}
-        return idx, (p + f)[idx], mats
+        tensor = np.dstack([cv2.GaussianBlur(t, (0, 0), sig) for t in (ix * ix, ix * iy, iy * iy)])
 
-    def _solve(self, s: _Setup, u: np.ndarray, u0: np.ndarray, idx: np.ndarray, goal_px: np.ndarray,
-               mats: np.ndarray) -> np.ndarray:
-        """Levenberg-Marquardt (Huber IRLS, prior toward u0) on the free parameters; returns the new u."""
-        o = self.options
-        sel = s.face_rows(o["face_tol"])[idx]
-        free = s.space.free
-        fi = np.argwhere(free)
-        x0 = u0[free].astype(np.float64)
-        x = u[free].astype(np.float64)
-        d = len(x)
-        n = max(len(idx), 1)
-        lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
+        def points(rows: np.ndarray):  # (indices into rows, goals, M) of the usable points among rows
+            p = px_all[rows]
+            f = _sample(fwd, p)
+            ok = vis_all[rows] & np.isfinite(f).all(axis=1)
+            if bwd is not None:
+                err = np.linalg.norm(f + _sample(bwd, p + f), axis=1)
+                ok &= err <= o["fb_tol"] + 0.05 * np.linalg.norm(f, axis=1)
+            t = _sample(tensor, p)  # (N, 3): xx, xy, yy
+            tens = np.stack([np.stack([t[:, 0], t[:, 1]], -1), np.stack([t[:, 1], t[:, 2]], -1)], -2)
+            tr = t[:, 0] + t[:, 2]
+            ok &= tr > 1e-12
+            idx = np.flatnonzero(ok)
+            if len(idx) > o["max_points"]:
+                idx = idx[np.linspace(0, len(idx) - 1, int(o["max_points"])).round().astype(np.int64)]
+            if o["aperture"] and len(idx):
+                c = float(np.median(tr[idx])) * float(o["aperture"])
+                mats = tens[idx] / (tr[idx] + c)[:, None, None]
+            else:
+                mats = np.broadcast_to(np.eye(2), (len(idx), 2, 2)).copy()
+            return idx, (p + f)[idx], mats
 
-        def pixels(xs: np.ndarray) -> np.ndarray:  # (B, D) -> (B, n, 2) pixels of the selected vertices
-            us = np.repeat(u[None], len(xs), axis=0)
-            us[:, fi[:, 0], fi[:, 1]] = xs
-            return s.pixels(us, sel)
+        rows = s.face_rows(o["face_tol"])
+        idx, goal, mats = points(rows)
+        rigid = None
+        if o["similarity"] > 0 and len(s.rigid):
+            r_idx, r_goal, r_mats = points(s.rigid)
+            rigid = (q_all[s.rigid][r_idx], r_goal, r_mats)
+        self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
+                     "rigid": 0 if rigid is None else len(rigid[0])}
+        photo = None
+        if o["photometric"] > 0:
+            sig_p = float(o["photo_blur"])
+            ta = cv2.GaussianBlur(a.astype(np.float32), (0, 0), sig_p)  # (H, W) view, blurred further
+            tb = cv2.GaussianBlur(b.astype(np.float32), (0, 0), sig_p)
+            gx, gy = cv2.Sobel(tb, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(tb, cv2.CV_32F, 0, 1, ksize=3) / 8
+            pidx = np.flatnonzero(vis_all[rows])
+            if len(pidx) > o["max_points"]:
+                pidx = pidx[np.linspace(0, len(pidx) - 1, int(o["max_points"])).round().astype(np.int64)]
+            tmpl = _sample(ta[..., None], px_all[rows][pidx])[:, 0]
+            photo = {"idx": pidx, "template": tmpl, "field": np.dstack([tb, gx, gy]).astype(np.float32)}
+        return (idx, goal, mats), rigid, photo
 
-        def rnorm(res: np.ndarray) -> np.ndarray:  # sqrt(r^T M r) per point
-            return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-
-        def cost(px: np.ndarray, xv: np.ndarray) -> float:
-            r = rnorm(px - goal_px)
-            rho = np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
-            return float(rho.sum() / n + 0.5 * lam * np.sum((xv - x0) ** 2))
-
-        px = pixels(x[None])[0]
-        c = cost(px, x)
-        mu = 1e-3
-        for _ in range(int(o["lm_iters"])):
-            sign = np.where(x < 0.5, 1.0, -1.0)  # one-sided differences into the box
-            xs = x[None] + np.diag(sign * h)
-            jac = (pixels(xs) - px[None]) / (sign * h)[:, None, None]  # (D, n, 2)
-            jac = jac.transpose(1, 2, 0)  # (n, 2, D)
-            res = (px - goal_px)  # (n, 2)
-            r = rnorm(res)
+    def _stabilise(self, s: _Setup, sim: np.ndarray, rigid) -> np.ndarray:
+        """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
+        Huber IRLS; linear in (tx, ty, a, b)); `sim` unchanged when there are fewer than 20 of them."""
+        if rigid is None or len(rigid[0]) < 20:
+            return sim
+        q, goal, mats = rigid
+        rel = q - s.centre
+        one, zero = np.ones(len(rel)), np.zeros(len(rel))
+        jac = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
+                        np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
+        rhs = goal - q  # model: p = q + J sim
+        x = sim.astype(np.float64).copy()
+        delta = float(self.options["huber"])
+        for _ in range(5):
+            res = np.einsum("nad,d->na", jac, x) - rhs
+            r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
             wm = mats * np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-12))[:, None, None]
             mj = np.einsum("nab,nbd->nad", wm, jac)
-            a = np.einsum("nad,nae->de", jac, mj) / n + lam * np.eye(d)
-            g = np.einsum("nad,na->d", mj, res) / n + lam * (x - x0)
+            hess = np.einsum("nad,nae->de", jac, mj) + 1e-6 * np.diag([1, 1, s.scale_px ** 2, s.scale_px ** 2])
+            x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
+        return x
+
+    def _solve(self, s: _Setup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
+               goal: np.ndarray, mats: np.ndarray, photo: dict | None = None, fixed_sim: bool = False
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton (Huber IRLS, prior toward u0) on the free parameters and the similarity, on the rig
+        model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the rest).
+        Terms: the flow goals of the face rows `idx` (aperture-weighted, px^2) and, with `photo`, the
+        photometric residual of its rows (target intensity at the moved vertex minus the view's intensity
+        where it was, divided by the median target gradient: px-like units) times `photometric`.
+        Returns (new u, new similarity)."""
+        o = self.options
+        face = s.face_rows(o["face_tol"])
+        pidx = photo["idx"] if photo is not None else np.zeros(0, np.int64)
+        both = np.union1d(idx, pidx)
+        fpos, ppos = np.searchsorted(both, idx), np.searchsorted(both, pidx)
+        free = s.space.free
+        fi = np.argwhere(free)
+        x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
+        d, n_f, n_p = len(x), max(len(idx), 1), max(len(pidx), 1)
+        lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
+        sim_on = o["similarity"] > 0 and not fixed_sim
+        lam_sim = np.array([1e-4, 1e-4, 1e-4 * s.scale_px ** 2, 1e-4 * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
+        sim_ref = np.zeros(4) if sim_on else sim.astype(np.float64)  # fixed: held where it is
+        # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
+        sign = np.where(x < 0.5, 1.0, -1.0)
+        xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
+        us = np.repeat(u[None], len(xs), axis=0)
+        us[:, fi[:, 0], fi[:, 1]] = xs
+        qs = s.pixels(us, face[both])  # (D + 1, n, 2)
+        jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
+        q = qs[0]
+        c = np.asarray(s.centre, np.float64)
+        w_p = float(o["photometric"])
+        if photo is not None:
+            field, tmpl = photo["field"], photo["template"]
+            gmag = np.hypot(field[..., 1], field[..., 2])
+            g_ref = float(np.median(gmag[gmag > 1e-3])) if (gmag > 1e-3).any() else 1.0
+            delta_p = float(o["photo_huber"])
+
+        def rnorm(res):  # sqrt(r^T M r) per flow point
+            return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
+
+        def model(xv, sv):  # (n, 2) view pixels and their Jacobian (n, 2, D + 4) of the linearised model
+            qq = q + jq @ (xv - x)
+            a_, b_ = 1.0 + sv[2], sv[3]
+            rel = qq - c
+            px = c + sv[:2] + np.stack([a_ * rel[:, 0] - b_ * rel[:, 1], b_ * rel[:, 0] + a_ * rel[:, 1]], 1)
+            jx = np.stack([a_ * jq[:, 0] - b_ * jq[:, 1], b_ * jq[:, 0] + a_ * jq[:, 1]], 1)  # (n, 2, D)
+            one, zero = np.ones(len(rel)), np.zeros(len(rel))
+            js = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
+                           np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
+            return px, np.concatenate([jx, js], axis=2)
+
+        def huber(r, dl):
+            return np.where(r <= dl, 0.5 * r * r, dl * (r - 0.5 * dl)), np.where(r <= dl, 1.0, dl / np.maximum(r, 1e-12))
+
+        def terms(xv, sv, want_jac):
+            px, jac = model(xv, sv)
+            total = 0.5 * lam * np.sum((xv - x0) ** 2) + 0.5 * np.sum(lam_sim * (sv - sim_ref) ** 2)
+            hess = grad = None
+            if want_jac:
+                hess = np.diag(np.concatenate([np.full(d, lam), lam_sim]))
+                grad = np.concatenate([lam * (xv - x0), lam_sim * (sv - sim_ref)])
+            if len(idx):
+                res = px[fpos] - goal
+                r = rnorm(res)
+                rho, wt = huber(r, delta)
+                total += float(rho.sum() / n_f)
+                if want_jac:
+                    jf = jac[fpos]
+                    mj = np.einsum("nab,nbd->nad", mats * wt[:, None, None], jf)
+                    hess += np.einsum("nad,nae->de", jf, mj) / n_f
+                    grad += np.einsum("nad,na->d", mj, res) / n_f
+            if photo is not None and len(pidx):
+                vals = _sample(field, px[ppos])  # (n, 3): intensity, d/dx, d/dy
+                res = (vals[:, 0] - tmpl) / g_ref
+                rho, wt = huber(np.abs(res), delta_p)
+                total += w_p * float(rho.sum() / n_p)
+                if want_jac:
+                    jp = np.einsum("na,nad->nd", vals[:, 1:] / g_ref, jac[ppos])  # (n, D + 4)
+                    hess += w_p * (jp * wt[:, None]).T @ jp / n_p
+                    grad += w_p * (jp * (wt * res)[:, None]).sum(0) / n_p
+            return total, hess, grad
+
+        sv = sim.astype(np.float64).copy()
+        cur = terms(x, sv, False)[0]
+        mu = 1e-4
+        for _ in range(int(o["lm_iters"])):
+            _, hess, grad = terms(x, sv, True)
             improved = False
-            for _ in range(8):
-                step = -np.linalg.solve(a + mu * np.diag(np.diag(a) + 1e-9), g)
-                xn = np.clip(x + step, 0.0, 1.0)
-                pn = pixels(xn[None])[0]
-                cn = cost(pn, xn)
-                if cn < c:
-                    x, px, c, mu, improved = xn, pn, cn, max(mu / 3, 1e-7), True
+            for _ in range(6):
+                step = -np.linalg.solve(hess + mu * np.diag(np.diag(hess) + 1e-9), grad)
+                xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
+                cn = terms(xn, sn, False)[0]
+                if cn < cur:
+                    x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
                     break
                 mu *= 4
             if not improved or np.abs(step).max() < 1e-6:
                 break
         out = u.copy()
         out[free] = x
-        return out
+        return out, sv
 
     # -- the fit -------------------------------------------------------------------------------------------
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
@@ -339,36 +467,47 @@ class Method:
         goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
+        sim0 = np.zeros(4)
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
-        imgs = tracker.render([u0])
-        tracker.iterations += 1
-        cur, cur_img = u0, imgs[0]
-        cur_loss = pixel_loss(prepare(cur_img), goal)
+
+        def view_of(u, sim):  # (view image, its pixel loss): the render at u moved by the similarity
+            (img,) = tracker.render([u])
+            tracker.iterations += 1
+            view = s.warp(img, sim)
+            return view, pixel_loss(prepare(view), goal)
+
+        cur, cur_sim = u0, sim0
+        cur_view, cur_loss = view_of(cur, cur_sim)
         tracker.offer(cur, cur_loss)
+        self.similarity = cur_sim
         pending = None  # a candidate to render (backtrack) instead of solving
         for _ in range(int(o["passes"])):
             if (why := tracker.exhausted()) is not None:
                 return tracker.result(why)
             if pending is None:
-                idx, goal_px, mats = self._correspondences(s, cur, cur_img, target)
-                if len(idx) < 3:
+                (idx, goal_px, mats), rigid, photo = self._correspondences(s, cur, cur_sim, cur_view, target)
+                if len(idx) < 3 and (photo is None or len(photo["idx"]) < 3):
                     return tracker.result("converged")
-                new = self._solve(s, cur, u0, idx, goal_px, mats)
-                if np.abs(new - cur)[space.free].max(initial=0.0) < o["min_step"]:
+                stab = self._stabilise(s, cur_sim, rigid)
+                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, photo, fixed_sim=rigid is not None)
+                moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
+                            np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
+                            np.abs(new_sim[2:] - cur_sim[2:]).max())
+                if moved < o["min_step"]:
                     return tracker.result("converged")
             else:
-                new, pending = pending, None
-            (new_img,) = tracker.render([new])
-            tracker.iterations += 1
-            new_loss = pixel_loss(prepare(new_img), goal)
-            tracker.offer(new, new_loss)
+                (new, new_sim), pending = pending, None
+            new_view, new_loss = view_of(new, new_sim)
             if new_loss < cur_loss:
-                cur, cur_img, cur_loss = new, new_img, new_loss
+                cur, cur_sim, cur_view, cur_loss = new, new_sim, new_view, new_loss
+                tracker.offer(cur, cur_loss)
+                self.similarity = cur_sim
             else:  # worse: next try halfway back toward the best
-                half = 0.5 * (cur + new)
-                if np.abs(half - cur)[space.free].max(initial=0.0) < o["min_step"]:
+                half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
+                if np.abs(half - cur)[space.free].max(initial=0.0) < o["min_step"] and \
+                        np.abs(half_sim - cur_sim).max() < o["min_step"]:
                     return tracker.result("converged")
-                pending = half
+                pending = (half, half_sim)
             tracker.report(pixel=cur_loss, last=new_loss, **getattr(self, "last", {}))
         return tracker.result("converged")
