@@ -294,7 +294,7 @@ def test_options(env):
     assert env["store"].get_job(None, ok.json()["id"]).options == ok.json()["options"]
     before = snapshot(env)
     for options, status, code, needle in [
-            ('{"smoothing": 0.5}', 422, "option_unsupported", "smoothing"),
+            ('{"smoothing": 1.5}', 400, "bad_options", "smoothing"),
             ('{"head_motion": true}', 422, "option_unsupported", "head_motion"),
             ('{"colour": "red"}', 422, "option_unsupported", "colour"),
             ("{not json", 400, "bad_options", "JSON"),

@@ -63,7 +63,7 @@ def test_fit_single_frame_to_fbx_with_expressiveness(targets, tmp_path):
 
 @pytest.mark.parametrize("args, words", [
     (["--method", "magic"], "magic"),
-    (["--options", '{"smoothing": 0.5}'], "option_unsupported"),
+    (["--options", '{"smoothing": 2}'], "smoothing"),
     (["--options", '{"head_motion": true}'], "option_unsupported"),
 ])
 def test_fit_refuses_bad_options(targets, tmp_path, args, words):

@@ -2,19 +2,19 @@
 
 import pytest
 
-from rigfit_trainer.options import OptionError, parse_options
+from rigfit_trainer.options import OptionError, parse_options, resolve_method
 
 
 def test_defaults_and_method_flag():
     o = parse_options(None)
-    assert o.method == "approximator" and o.budget.renders == 300 and o.expressiveness == 1.0
+    assert o.method is None and o.budget.renders == 300 and o.expressiveness == 1.0 and o.smoothing == 0.0
     o = parse_options('{"method": "cmaes", "budget": {"renders": 50}, "expressiveness": 1.5}', method="autoencoder")
     assert o.method == "autoencoder" and o.budget.renders == 50 and o.to_budget().renders == 50
 
 
 @pytest.mark.parametrize("text, code, words", [
     ('{"colour": 1}', "option_unsupported", "colour"),
-    ('{"smoothing": 0.5}', "option_unsupported", "smoothing"),
+    ('{"smoothing": 1.5}', "bad_options", "smoothing"),
     ('{"head_motion": true}', "option_unsupported", "head_motion"),
     ('{"method": "magic"}', "bad_options", "magic"),
     ('{"expressiveness": 3}', "bad_options", "expressiveness"),
@@ -27,3 +27,15 @@ def test_refusals(text, code, words):
     with pytest.raises(OptionError) as e:
         parse_options(text)
     assert e.value.code == code and words in e.value.message
+
+
+def test_smoothing_is_accepted():
+    assert parse_options('{"smoothing": 0.5}').smoothing == 0.5
+
+
+def test_default_method_depends_on_the_rig_model():
+    exact = {"rig_model": {"exact": True, "max_error": 1e-7}}
+    assert resolve_method(None, exact) == "flow"
+    assert resolve_method(None, {"rig_model": {"exact": False, "max_error": 0.08}}) == "approximator"
+    assert resolve_method(None, {}) == "approximator"  # registered before rig models existed
+    assert resolve_method("cmaes", exact) == "cmaes"

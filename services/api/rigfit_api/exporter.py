@@ -28,7 +28,8 @@ from pathlib import Path
 
 from rigfit_proto.errors import child_error
 from rigfit_proto.bundle import BundleError, bundle_id
-from rigfit_trainer.options import DEFAULT_METHOD
+from rigfit_trainer.options import resolve_method
+from rigfit_trainer.smoothing import smooth_frames
 
 from .errors import ApiError, ConflictError, Unprocessable
 from .registrar import child_env
@@ -72,8 +73,9 @@ def _job_info(settings: Settings, store: Store, job: Job) -> dict:
         return json.loads((job_dir(settings, job.id) / INFO_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         pass  # written by another version, or lost: rebuild what can be
-    info = {"fps": DEFAULT_FPS, "start_frame": 0, "method": job.options.get("method", DEFAULT_METHOD)}
     rig = store.get_rig(job.owner, job.rig_id)
+    info = {"fps": DEFAULT_FPS, "start_frame": 0,
+            "method": resolve_method(job.options.get("method"), rig.registration if rig is not None else {})}
     if rig is not None:
         info.update(rig_sha256=rig.registration.get("rig", {}).get("sha256", rig.sha256),
                     armature=rig.registration.get("rig", {}).get("armature"))
@@ -82,6 +84,15 @@ def _job_info(settings: Settings, store: Store, job: Job) -> dict:
         except (BundleError, OSError):
             info["registration_bundle"] = None
     return info
+
+
+def _smoothing(options: dict) -> float:
+    """The job's `smoothing` option (0 when absent or not a number; the options were checked at creation)."""
+    try:
+        value = float(options.get("smoothing") or 0.0)
+    except (TypeError, ValueError):
+        return 0.0
+    return value if value > 0 else 0.0
 
 
 def animation_document(settings: Settings, store: Store, job: Job) -> tuple[dict, bool]:
@@ -98,9 +109,13 @@ def animation_document(settings: Settings, store: Store, job: Job) -> tuple[dict
         if item.get("loss") is None:
             item["loss"] = f.loss
         frames.append(item)
+    fps = info.get("fps") or DEFAULT_FPS
+    smoothing = _smoothing(job.options)
+    if smoothing > 0:
+        frames = smooth_frames(frames, smoothing, fps)
     doc = {"format": "rigfit.animation/1", "rig_sha256": info.get("rig_sha256"), "armature": info.get("armature"),
-           "fps": info.get("fps") or DEFAULT_FPS, "start_frame": start, "frames": frames,
-           "registration_bundle": info.get("registration_bundle"), "method": info.get("method", DEFAULT_METHOD)}
+           "fps": fps, "start_frame": start, "frames": frames,
+           "registration_bundle": info.get("registration_bundle"), "method": info.get("method")}
     partial = not job.ended
     if partial:
         doc["partial"] = True

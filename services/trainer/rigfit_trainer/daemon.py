@@ -36,8 +36,9 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
-from .fit import method_for, start_point
-from .options import OptionError, parse_options
+from .confidence import FaceCheck
+from .fit import fit_frame, method_for, start_point
+from .options import OptionError, parse_options, resolve_method
 from .params import ControlSpace
 
 log = logging.getLogger("rigfit.trainer")
@@ -54,7 +55,7 @@ class FrameFailed(RigfitError):
 class _Rig:
     reg: Registration
     handle: object  # the pool's rig handle (pool.add_rig)
-    neutral: dict  # bones tuple -> neutral render, per ControlSpace
+    neutral: dict  # control names tuple -> (neutral render, its FaceCheck), per ControlSpace
 
 
 def _read_frame(path: Path) -> np.ndarray:
@@ -146,21 +147,25 @@ class Trainer:
 
         key = tuple(space.names)
         if key not in rig.neutral:
-            rig.neutral[key] = render([space.neutral()])[0]
+            img = render([space.neutral()])[0]
+            rig.neutral[key] = (img, FaceCheck(img))
+        neutral_img, check = rig.neutral[key]
         prev = None
         if claim.prev_result and claim.prev_result.get("bones"):
-            prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness)
-        init = start_point(space, render, target, prev, rig.neutral[key])
+            prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness,
+                                   shape_keys=claim.prev_result.get("shape_keys"))
+        init = start_point(space, render, target, prev, neutral_img)
         try:
-            method = method_for(opts.method, opts.method_options, rig.reg, self.data / claim.reg_path)
+            method = method_for(resolve_method(opts.method, rig.reg), opts.method_options, rig.reg,
+                                self.data / claim.reg_path)
         except RigfitError as e:
             raise FrameFailed(str(e)) from None
-        res = method.fit(target, space, render, opts.to_budget(), init=init, stop=halt)
+        res = fit_frame(method, check, target, space, render, opts.to_budget(), init, halt)
         pose = space.to_pose(res.u, opts.expressiveness)
-        result = {"source": claim.source, "loss": res.loss, "confidence": None, "flags": [],
-                  "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()}, "shape_keys": {},
-                  "renders": res.renders, "stopped": res.stopped}
-        return result, res.loss, target, render([res.u])[0]
+        result = {"source": claim.source, "loss": res.loss, "confidence": res.confidence, "flags": res.flags,
+                  "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
+                  "shape_keys": dict(pose.shape_keys), "renders": res.renders, "stopped": res.stopped}
+        return result, res.loss, target, res.image
 
     def step(self, stop: threading.Event) -> bool:
         """Claim and process one frame; False when there was nothing to claim."""

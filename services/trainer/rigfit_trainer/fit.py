@@ -4,6 +4,12 @@ fit_frames(reg_dir, frames, options, pool) renders through a RenderPool (embedde
 path), fits every frame in order with the chosen method (a single frame starts from neutral; each next
 frame warm-starts from the previous fit) and returns the animation document (format rigfit.animation/1)
 plus the frames it could not fit. Ground truth never enters here.
+
+Every frame (here and in the gateway's trainer) goes through `fit_frame`: a target that does not look like
+the rig's face is not fitted (flag `no_face`, the start pose held); a fit whose render does not explain the
+target (flag `low_confidence`) is replaced by the start pose too, so a blank or unrelated frame never
+yields a wild pose (rigfit_trainer.confidence). With `smoothing` > 0 the finished sequence is smoothed
+(rigfit_trainer.smoothing; the per-frame `loss` stays the unsmoothed fit's).
 """
 
 from __future__ import annotations
@@ -23,11 +29,13 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
+from .confidence import FaceCheck
 from .frames import FrameError
 from .imaging import pixel_loss, prepare
-from .methods.base import Progress
-from .options import JobOptions
+from .methods.base import FitResult, Progress
+from .options import JobOptions, resolve_method
 from .params import ControlSpace
+from .smoothing import smooth_frames
 
 
 def load_method(name: str, options: dict):
@@ -64,6 +72,36 @@ def start_point(space: ControlSpace, render, target: np.ndarray, prev: np.ndarra
 
 
 @dataclass
+class FrameFit:
+    u: np.ndarray  # (C, 6) the frame's parameters (the fit, or the held start pose)
+    loss: float  # pixel loss of u's image against the target
+    renders: int
+    stopped: str  # the method's reason, or "no_face" / "low_confidence" when the start pose was held
+    confidence: float
+    flags: list[str]
+    image: np.ndarray  # the image `loss` compares (the fit's render or view)
+
+
+def fit_frame(method, check: FaceCheck, target: np.ndarray, space: ControlSpace, render, budget, init: np.ndarray,
+              stop: threading.Event | None = None, progress: Callable[[Progress], None] | None = None) -> FrameFit:
+    """One frame through `method` from `init`, with the checks of the module docstring."""
+    def held(flag: str, renders: int, confidence: float) -> FrameFit:
+        (img,) = render([init])
+        return FrameFit(np.array(init, copy=True), pixel_loss(prepare(img), prepare(target)), renders + 1, flag,
+                        confidence, [flag], img)
+
+    if check.no_face(target):
+        return held("no_face", 0, 0.0)
+    res: FitResult = method.fit(target, space, render, budget, init=init, progress=progress, stop=stop)
+    img = res.image if res.image is not None else render([res.u])[0]
+    renders = res.renders + (res.image is None)
+    confidence, flags = check.assess(target, img)
+    if "low_confidence" in flags:
+        return held("low_confidence", renders, confidence)
+    return FrameFit(res.u, res.loss, renders, res.stopped, confidence, flags, img)
+
+
+@dataclass
 class FrameReport:
     n: int
     source: str
@@ -95,11 +133,13 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
         return [img for batch in pool.render_batches(rig, chunks) for img in batch]
 
-    method = method_for(options.method, options.method_options, reg, reg_dir)
+    name = resolve_method(options.method, reg)
+    method = method_for(name, options.method_options, reg, reg_dir)
     (neutral_img,) = render([space.neutral()])
+    check = FaceCheck(neutral_img)
     out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
            "fps": fps, "start_frame": start_frame, "frames": [],
-           "registration_bundle": bundle_id(reg_dir), "method": options.method}
+           "registration_bundle": bundle_id(reg_dir), "method": name}
     outcome = FitOutcome(out)
     u_prev = space.neutral()
     for n, item in enumerate(frames):
@@ -112,22 +152,23 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         t0 = time.monotonic()
         try:
             init = start_point(space, render, target, u_prev if n else None, neutral_img)
-            result = method.fit(target, space, render, options.to_budget(), init=init, progress=on_progress,
-                                stop=stop)
+            result = fit_frame(method, check, target, space, render, options.to_budget(), init, stop, on_progress)
         except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others
             outcome.failed.append((source, f"{type(e).__name__}: {e}"))
             continue
         u_prev = result.u
         pose = space.to_pose(result.u, options.expressiveness)
         out["frames"].append({
-            "frame": start_frame + n, "source": source, "loss": result.loss, "confidence": None, "flags": [],
-            "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()}, "shape_keys": {}})
+            "frame": start_frame + n, "source": source, "loss": result.loss, "confidence": result.confidence,
+            "flags": result.flags, "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
+            "shape_keys": dict(pose.shape_keys)})
         report = FrameReport(n, source, result.loss, pixel_loss(prepare(target), prepare(neutral_img)),
                              result.renders, time.monotonic() - t0)
         if keep_previews:
-            (fit_img,) = render([result.u])
-            report.preview = (target, fit_img)
+            report.preview = (target, result.image)
         outcome.reports.append(report)
         if on_frame is not None:
             on_frame(report)
+    if options.smoothing > 0:
+        out["frames"] = smooth_frames(out["frames"], options.smoothing, fps)
     return outcome

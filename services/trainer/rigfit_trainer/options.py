@@ -2,8 +2,10 @@
 
 {"method": NAME, "budget": {"renders": N} | {"seconds": S} | {"iterations": N}, "bones": [NAMES],
  "smoothing": 0..1, "expressiveness": 0..2, "head_motion": true|false}
-This version fits facial controls only, frame by frame with warm starts: `smoothing` > 0 and
-`head_motion: true` are refused with option_unsupported (never ignored silently).
+`method` left out means DEFAULT_METHOD ("flow") for a rig with an exact rig model and FALLBACK_METHOD
+("approximator", render-only) otherwise: `resolve_method`. `smoothing` > 0 smooths the finished sequence
+(rigfit_trainer.smoothing, zero-phase). This version stabilises the head in 2D but does not export head
+motion: `head_motion: true` is refused with option_unsupported (never ignored silently).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from rigfit_proto.pose import validation_summary
 from .methods.base import Budget
 
 METHODS = ("approximator", "cmaes", "autoencoder", "flow")
-DEFAULT_METHOD = "approximator"
+DEFAULT_METHOD = "flow"  # for rigs with an exact rig model (registration.json rig_model.exact)
+FALLBACK_METHOD = "approximator"  # for the others
 DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
 
 
@@ -40,7 +43,7 @@ class BudgetOptions(BaseModel):
 
 class JobOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    method: str = DEFAULT_METHOD
+    method: str | None = None  # None: resolve_method picks one per rig
     budget: BudgetOptions = Field(default_factory=lambda: BudgetOptions(**DEFAULT_BUDGET))
     bones: list[str] | None = None
     smoothing: float = Field(0.0, ge=0.0, le=1.0)
@@ -50,8 +53,8 @@ class JobOptions(BaseModel):
 
     @field_validator("method")
     @classmethod
-    def _known(cls, v: str) -> str:
-        if v not in METHODS:
+    def _known(cls, v: str | None) -> str | None:
+        if v is not None and v not in METHODS:
             raise ValueError(f"unknown method {v!r}: choose one of {', '.join(METHODS)}")
         return v
 
@@ -81,8 +84,17 @@ def parse_options(text: str | dict | None, method: str | None = None) -> JobOpti
         opts = JobOptions.model_validate(raw)
     except ValidationError as e:
         raise OptionError("bad_options", validation_summary(e)) from None
-    if opts.smoothing > 0:
-        raise OptionError("option_unsupported", "smoothing > 0 is not supported yet (frames are fitted one by one)")
     if opts.head_motion:
-        raise OptionError("option_unsupported", "head_motion is not supported yet: only facial controls are fitted")
+        raise OptionError("option_unsupported", "head_motion is not supported yet: the head is stabilised in 2D "
+                          "but only facial controls are fitted and exported")
     return opts
+
+
+def resolve_method(method: str | None, registration) -> str:
+    """The method to run: `method` when given, else DEFAULT_METHOD when the registration (a Registration or its
+    dict) has an exact rig model, else FALLBACK_METHOD."""
+    if method:
+        return method
+    rm = registration.get("rig_model") if isinstance(registration, dict) else getattr(registration, "rig_model", None)
+    exact = rm.get("exact") if isinstance(rm, dict) else getattr(rm, "exact", False)
+    return DEFAULT_METHOD if exact else FALLBACK_METHOD

@@ -3,7 +3,8 @@
     result = Method(**options).fit(target, space, render, budget, init=u0, progress=cb, stop=event)
 
 - target: (H, W, 3) uint8 RGB frame (already at the registration's resolution).
-- space: rigfit_trainer.params.ControlSpace; parameters u are (C, 6) arrays in [0, 1].
+- space: rigfit_trainer.params.ControlSpace; parameters u are (C, 6) arrays in [0, 1] (bone rows, then
+  shape-key rows with only axis 0 free: a method needs no special case, `space.free` says what to search).
 - render(us) -> list of (H, W, 3) uint8: renders a list of parameter arrays (one batch through the pool).
 - budget: at most `renders` renders, `seconds` wall time, `iterations` method iterations (any may be None);
   the method checks it and returns its BEST parameters so far when it runs out or `stop` is set.
@@ -47,6 +48,7 @@ class FitResult:
     iterations: int
     seconds: float
     stopped: str  # why it stopped: "converged", "budget", "stopped"
+    image: np.ndarray | None = None  # the image whose loss is `loss`, when the method kept it (else None)
 
 
 class Tracker:
@@ -56,16 +58,17 @@ class Tracker:
                  progress: Callable[[Progress], None] | None = None):
         self._render, self.budget, self.stop_event, self.progress = render, budget, stop, progress
         self.renders, self.iterations, self.t0 = 0, 0, time.monotonic()
-        self.best_u, self.best_loss = None, float("inf")
+        self.best_u, self.best_loss, self.best_image = None, float("inf"), None
 
     def render(self, us: list[np.ndarray]) -> list[np.ndarray]:
         imgs = self._render(us)
         self.renders += len(us)
         return imgs
 
-    def offer(self, u: np.ndarray, loss: float) -> None:
+    def offer(self, u: np.ndarray, loss: float, image: np.ndarray | None = None) -> None:
+        """A candidate and its pixel loss (and, optionally, the image compared: kept with the best)."""
         if loss < self.best_loss:
-            self.best_u, self.best_loss = np.array(u, copy=True), float(loss)
+            self.best_u, self.best_loss, self.best_image = np.array(u, copy=True), float(loss), image
 
     def left(self) -> int | None:
         """Renders left (None: unbounded by renders)."""
@@ -89,4 +92,4 @@ class Tracker:
 
     def result(self, stopped: str) -> FitResult:
         return FitResult(self.best_u, self.best_loss, self.renders, self.iterations, time.monotonic() - self.t0,
-                         stopped)
+                         stopped, self.best_image)

@@ -1,7 +1,7 @@
 """Method "flow": dense optical flow to the target, a robust Gauss-Newton solve through the rig model with
 a 2D stabilisation of the head, render-in-the-loop refinement (issue 6, items 2-4).
 
-    Method(reg_dir=folder, passes=5).fit(target, space, render, budget, init=u0)
+    Method(reg_dir=folder, passes=8).fit(target, space, render, budget, init=u0)
 
 Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true): the method
 receives only `space`, so the registration folder comes as the option `reg_dir` (fit.py / daemon.py pass it:
@@ -61,10 +61,10 @@ from rigfit_trainer.params import ControlSpace
 
 DEFAULTS = {
     "reg_dir": None,  # the registration folder (rig_model.npz, registration.json): fit.py / daemon.py pass it
-    "passes": 5,  # flow + solve + render rounds at most
+    "passes": 8,  # flow + solve + render rounds at most
     "lm_iters": 30,  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
     "huber": 1.0,  # px: robust loss threshold on the 2D reprojection residual
-    "prior": 1e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
+    "prior": 3e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
     "blur": 1.5,  # Gaussian sigma (px) before flow; 0: none
     "dis_preset": "medium",  # OpenCV DIS preset: ultrafast, fast, medium
     "fb_tol": 1.5,  # px: forward-backward flow consistency tolerance (0 or None: no check)
@@ -79,6 +79,7 @@ DEFAULTS = {
     "photometric": 0.0,  # weight of the photometric term (0: flow only)
     "photo_blur": 1.5,  # px: extra Gaussian blur of the normalised images for the photometric term
     "photo_huber": 0.5,  # robust threshold of the photometric residual (in px-like units)
+    "stab_min_px": 0.5,  # px: a stabilisation that moves the face by less is noise (kept as it was)
     "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
@@ -353,7 +354,8 @@ class Method:
             mj = np.einsum("nab,nbd->nad", wm, jac)
             hess = np.einsum("nad,nae->de", jac, mj) + 1e-6 * np.diag([1, 1, s.scale_px ** 2, s.scale_px ** 2])
             x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
-        return x
+        change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
+        return x if change.max() >= float(self.options["stab_min_px"]) else sim
 
     def _solve(self, s: _Setup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, photo: dict | None = None, fixed_sim: bool = False
@@ -479,7 +481,7 @@ class Method:
 
         cur, cur_sim = u0, sim0
         cur_view, cur_loss = view_of(cur, cur_sim)
-        tracker.offer(cur, cur_loss)
+        tracker.offer(cur, cur_loss, cur_view)
         self.similarity = cur_sim
         pending = None  # a candidate to render (backtrack) instead of solving
         for _ in range(int(o["passes"])):
@@ -501,7 +503,7 @@ class Method:
             new_view, new_loss = view_of(new, new_sim)
             if new_loss < cur_loss:
                 cur, cur_sim, cur_view, cur_loss = new, new_sim, new_view, new_loss
-                tracker.offer(cur, cur_loss)
+                tracker.offer(cur, cur_loss, cur_view)
                 self.similarity = cur_sim
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)

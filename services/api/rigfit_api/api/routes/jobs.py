@@ -35,7 +35,7 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from rigfit_proto.registration import Registration
-from rigfit_trainer.options import DEFAULT_METHOD, OptionError, parse_options
+from rigfit_trainer.options import OptionError, parse_options, resolve_method
 
 from ...errors import ApiError, BadRequest, ConflictError, NotFoundError, Unprocessable
 from ...exporter import FORMATS, MEDIA_TYPES, animation_document, export_file, write_job_info
@@ -103,10 +103,11 @@ def _options(text: str | None, registration: dict) -> dict:
         raise ApiError(422 if e.code == "option_unsupported" else 400, e.code, e.message) from None
     if opts.bones is not None:
         known = {c.get("name") for c in registration.get("facial_controls", []) if isinstance(c, dict)}
+        known |= {f"{k.get('mesh')}/{k.get('name')}" for k in registration.get("shape_keys", []) if isinstance(k, dict)}
         unknown = [b for b in opts.bones if b not in known]
         if unknown:
-            raise BadRequest(f"options.bones: not facial controls of this rig: {', '.join(map(str, unknown[:10]))}",
-                             "bad_options")
+            raise BadRequest(f"options.bones: not facial controls or shape keys (Mesh/Key) of this rig: "
+                             f"{', '.join(map(str, unknown[:10]))}", "bad_options")
     return opts.model_dump(mode="json", exclude_unset=True)
 
 
@@ -126,7 +127,7 @@ def _make_job(settings, store, owner: str, rig: Rig, frames: list[UploadFile], o
                               background=tuple(reg.render.background), limits=limits,
                               budget=ByteBudget(settings.max_upload_bytes))
         write_job_info(folder, rig, settings.rigs_dir / rig.id / "reg", fps=fps or staged.fps or DEFAULT_FPS,
-                       start_frame=start_frame, method=options.get("method", DEFAULT_METHOD))
+                       start_frame=start_frame, method=resolve_method(options.get("method"), reg))
         try:
             return store.create_job(owner, job_id, rig.id, options, staged.sources)
         except NotFound:
