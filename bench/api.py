@@ -83,7 +83,7 @@ def make_frames(reg_dir: Path, n: int, seed: int = 5) -> bytes:
     from rigfit_trainer.params import ControlSpace
 
     reg = Registration.load(reg_dir)
-    space = ControlSpace(reg)
+    space = ControlSpace(reg, shape_keys=False)  # bones only, as in the load runs before shape-key rows
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 24.0
     us = []

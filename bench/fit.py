@@ -43,7 +43,7 @@ from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
 from rigfit_trainer.fit import method_for  # noqa: E402  (the options `rigfit fit` gives each method)
 from rigfit_trainer.methods.base import Budget  # noqa: E402
-from rigfit_trainer.params import ControlSpace  # noqa: E402
+from rigfit_trainer.params import ControlSpace, key_neutrals  # noqa: E402
 
 REPO = targets.REPO
 PSEUDO = ("neutral", "oracle")
@@ -92,10 +92,11 @@ class RigRun:
         self.name, self.args, self.pool = name, args, pool
         self.reg_dir = targets.register(name, args.work)
         self.reg = Registration.load(self.reg_dir)
-        self.space = ControlSpace(self.reg)
+        self.space = ControlSpace(self.reg, key_neutral=key_neutrals(self.reg_dir))  # what methods fit: bones + keys
         self.cache = args.work / "work" / name
-        self.gts = targets.ground_truths(name, self.reg_dir, self.reg, self.space, args.random, args.seed, self.cache,
-                                         QUICK_EXPRESSIONS if args.quick else None)
+        # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
+        self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
+                                         args.random, args.seed, self.cache, QUICK_EXPRESSIONS if args.quick else None)
         self.gt_faces = targets.face_set(self.reg_dir, [Pose()] + [g.pose for g in self.gts], self.cache,
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None

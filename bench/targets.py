@@ -11,8 +11,10 @@ Ground truth (`ground_truths`), each a `GT(name, set, pose, u)`:
     best matches the wanted direction (e.g. jaw: rotation that moves the chin down) and goes a fraction of the
     way there. "out" is away from the face centre; "left" is the character's left (image right);
   * set "shapekeys" (VRM rigs only): VRM blend-shape presets (a, blink, joy, blink_l) mapped to the imported
-    `target_N` keys through the file's VRM extension. The methods fit bones only, so this set measures what a
-    bone fit cannot reach.
+    `target_N` keys through the file's VRM extension. The methods fit the registered shape keys beside the
+    bones (ControlSpace key rows), so this set measures how well they recover them.
+Random and hand GTs are made in a BONES-ONLY space (bench/fit.py passes ControlSpace(reg, shape_keys=False)),
+so they stay comparable with runs made before shape keys were fitted.
 Target kinds (`make_target`): "clean" (the render of the GT pose through the pool), "degraded" (`damage`: colour
 and brightness shift, blur, a shift of a few pixels, noise, JPEG; seeded) and "warped" (`warp`: the neutral
 render pushed by the GT motion field, i.e. the posed mesh rasterised with its neutral projections as texture
@@ -67,7 +69,7 @@ class GT:
     name: str  # expression name ("random3", "jaw_open", "vrm_blink")
     set: str  # "random" | "hand" | "shapekeys"
     pose: Pose  # absolute pose (what the target is rendered from)
-    u: np.ndarray | None  # (C, 6) unit parameters of the bone part, None for shape-key poses
+    u: np.ndarray | None  # (C, 6) unit parameters in the bones-only space, None for shape-key poses
 
 
 # -- subprocess helpers ----------------------------------------------------------------------------------

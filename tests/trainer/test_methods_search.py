@@ -4,10 +4,12 @@
     axes, one asymmetric range) and a synthetic image in which every free axis k scales its own Gaussian blob
     linearly in u_k. The pixel loss is then (nearly) a separable, convex function of u with a KNOWN optimum:
     the target's u*. Checked: the optimum is found, the renders budget holds, the best-so-far comes back on
-    stop, seeded determinism, locked axes untouched, impact-tree order, unknown options refused.
+    stop, seeded determinism, locked axes untouched, impact-tree order, shape-key rows searched after the
+    bones, unknown options refused.
 (b) One real test per method on the sample rig through LocalPool(workers=2): target = the jaw opened to 80% of
     its rotation range about local X, ALL controls free; the fit must beat neutral's pixel loss clearly and
     reach a ratio2d (rigfit_renderer.metric) below 0.4 (approximator) / 0.8 (cmaes).
+(Shape keys on a real rig: tests/trainer/test_fit_shape_keys.py.)
 """
 
 from __future__ import annotations
@@ -199,6 +201,22 @@ def test_cmaes_is_deterministic_with_a_seed_and_leaves_global_random_alone(fake)
         cmaes.Method(seed=0)  # cma would take 0 as "seed from the clock"
 
 
+def test_approximator_fits_shape_key_rows_after_the_bones():
+    """Key rows (axis 0 free, not in the impact tree) are searched, after every bone row."""
+    doc = fake_registration().model_dump(mode="json")
+    doc["shape_keys"] = [{"mesh": "Face", "name": "A", "range": [0, 1]}, {"mesh": "Face", "name": "B", "range": [-1, 1]}]
+    space = ControlSpace(Registration.model_validate(doc), ["c", "a", "Face/A", "Face/B"])  # <= 9 blobs in view
+    assert space.names == ["a", "c", "Face/A", "Face/B"] and space.dim == 7 + 2
+    u_star = space.neutral()
+    u_star[space.free] = np.random.default_rng(7).uniform(0.1, 0.9, space.dim)
+    render = FakeRender(space)
+    res = _make("approximator").fit(render.image(u_star), space, render, Budget())
+    assert np.abs(res.u - u_star)[space.free].max() < 0.05
+    off = np.array([(u != space.neutral()).any(axis=1) for u in render.log])  # (renders, rows) moved
+    first = [int(np.argmax(off[:, c])) for c in range(len(space.names))]
+    assert first[0] < first[1] < first[2] < first[3]  # a, c (impact-tree order), then Face/A, Face/B
+
+
 def test_impact_order_puts_parents_first():
     reg = fake_registration()
     names = [c.name for c in reg.facial_controls]  # b, a, c
@@ -257,3 +275,4 @@ def test_real_fit_of_an_opened_jaw(sample_fit, name, tmp_path):
     m = ratios_from_npz(tmp_path / "faces.npz", fit=2, gt=1, neutral=0)
     print(f"{line}, ratio2d {m['ratio2d']:.3f}, ratio3d {m['ratio3d']:.3f}")
     assert m["ratio2d"] < max_ratio, m
+

@@ -1,7 +1,9 @@
-"""TorchRigModel: matches the numpy reference (rigfit_proto.rig_model.evaluate) and Blender, differentiably."""
+"""TorchRigModel: matches the numpy reference (rigfit_proto.rig_model.evaluate) and Blender, differentiably;
+shape-key rows of u (godette) drive the model's keys as an explicit shape_keys argument does."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -11,7 +13,7 @@ import torch
 from conftest import run_python
 from rigfit_proto.registration import Registration
 from rigfit_proto.rig_model import RigModel, evaluate
-from rigfit_trainer.params import ControlSpace
+from rigfit_trainer.params import ControlSpace, key_neutrals
 from rigfit_trainer.rig_model import TorchRigModel
 
 
@@ -23,9 +25,12 @@ def _quat_matrix(q):
 
 
 def reference(model: RigModel, space: ControlSpace, u: np.ndarray, keys: dict | None = None) -> np.ndarray:
-    """numpy: ControlSpace.to_pose -> matrix_basis T R S (neutral scale) -> rig_model.evaluate."""
+    """numpy: ControlSpace.to_pose -> matrix_basis T R S (neutral scale) -> rig_model.evaluate; the pose's
+    shape-key values (the space's key rows) unless `keys` is given."""
     basis = {}
-    for name, ch in space.to_pose(u).bones.items():
+    pose = space.to_pose(u)
+    keys = pose.shape_keys if keys is None else keys
+    for name, ch in pose.bones.items():
         scale = np.linalg.norm(model.bone_basis[model.bone_index(name)][:3, :3], axis=0)
         m = np.eye(4)
         m[:3, :3] = _quat_matrix(ch.rotation_quaternion) * scale
@@ -38,7 +43,7 @@ def reference(model: RigModel, space: ControlSpace, u: np.ndarray, keys: dict | 
 def rig(request, registered):
     folder = registered(request.param)
     reg = Registration.load(folder)
-    return folder, reg, RigModel.load(folder), ControlSpace(reg)
+    return folder, reg, RigModel.load(folder), ControlSpace(reg, key_neutral=key_neutrals(folder))
 
 
 def test_matches_numpy_reference(rig):
@@ -52,13 +57,40 @@ def test_matches_numpy_reference(rig):
     np.testing.assert_allclose(neutral, np.concatenate(evaluate(model)), atol=1e-9)
     for i in range(len(u)):
         np.testing.assert_allclose(got[i], reference(model, space, u[i]), atol=1e-9)
-    if model.shape_keys:  # shape keys beside the bones
+    if model.shape_keys:  # an explicit shape_keys argument replaces the key rows' values
         vals = rng.uniform(0, 1, (1, len(model.shape_keys)))
         with torch.no_grad():
             got = trm(torch.as_tensor(u[:1]), torch.as_tensor(vals)).numpy()[0]
         want = reference(model, space, u[0], dict(zip(model.shape_keys, vals[0])))
         np.testing.assert_allclose(got, want, atol=1e-9)
         assert np.abs(got - trm(torch.as_tensor(u[:1])).detach().numpy()[0]).max() > 1e-4  # the keys move vertices
+
+
+def test_key_rows_equal_the_explicit_shape_keys(rig):
+    """u's key rows give the same mesh as a bones-only space with the same values passed as shape_keys, mapped
+    by name (a subset of keys in the space: the others stay neutral); a key the model lacks is refused."""
+    _, reg, model, space = rig
+    if not space.key_names:
+        pytest.skip("no shape keys")
+    bones_only = ControlSpace(reg, shape_keys=False)
+    rng = np.random.default_rng(8)
+    u = rng.uniform(0, 1, (3, *space.shape))
+    with torch.no_grad():
+        got = TorchRigModel(model, space)(torch.as_tensor(u)).numpy()
+        vals = np.stack([[dict(zip(space.key_names, space.key_values(x)))[k] for k in model.shape_keys] for x in u])
+        want = TorchRigModel(model, bones_only)(torch.as_tensor(u[:, :space.n_bones]), torch.as_tensor(vals)).numpy()
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        some = ControlSpace(reg, [space.bone_names[0], space.key_names[-1], space.key_names[1]],
+                            key_neutral=key_neutrals(rig[0]))
+        us = rng.uniform(0, 1, (2, *some.shape))
+        got = TorchRigModel(model, some)(torch.as_tensor(us)).numpy()
+        for i in range(len(us)):
+            np.testing.assert_allclose(got[i], reference(model, some, us[i]), atol=1e-9)
+        assert np.abs(got[0] - got[1]).max() > 1e-4
+    lacking = dataclasses.replace(model, key_names=np.array([k + "x" for k in model.shape_keys]))
+    with pytest.raises(ValueError, match=f"no shape key {space.key_names[0]}"):
+        TorchRigModel(lacking, space)
+    TorchRigModel(lacking, bones_only)  # a bones-only space needs no key of the model
 
 
 def test_gradients_flow(rig):
@@ -74,6 +106,9 @@ def test_gradients_flow(rig):
     assert np.abs(g[free]).max() > 0
     c = space.names.index(reg.facial_controls[0].name)
     assert np.abs(g[c][free[c]]).max() > 0, "the first control moves vertices but got no gradient"
+    moving_keys = [space.n_bones + k for k, name in enumerate(space.key_names)
+                   if model.key_offsets[model.shape_keys.index(name) + 1] > model.key_offsets[model.shape_keys.index(name)]]
+    assert all(np.abs(g[r, 0]) > 0 for r in moving_keys), "a shape-key row got no gradient"
 
 
 def test_project_matches_metric(rig):

@@ -3,14 +3,17 @@ differentiable (linear blend skinning + shape keys, rigfit_proto.rig_model's ref
 
     model = RigModel.load(reg_folder)            # rig_model.npz written at registration
     trm = TorchRigModel(model, ControlSpace(reg), camera=reg.camera.model_dump())
-    world = trm(u)                               # u (B, C, 6) in [0, 1] -> (B, V, 3)
+    world = trm(u)                               # u (B, C, 6) in [0, 1] (bone rows, key rows) -> (B, V, 3)
     px = trm.project(world)                      # (B, V, 2), pixel (0, 0) top-left
 
 Use it only where registration.json `rig_model.exact` is true (else fall back to render-only methods).
-u maps to channels as ControlSpace does: d = lo + clip(u, 0, 1) * (hi - lo) on free axes (0 elsewhere),
-location = neutral_loc + d[:3], rotation = q_neutral * q(Euler XYZ d[3:] degrees); matrix_basis =
+u maps to channels as ControlSpace does: d = lo + clip(u, 0, 1) * (hi - lo) on free axes (0 elsewhere);
+bone rows: location = neutral_loc + d[:3], rotation = q_neutral * q(Euler XYZ d[3:] degrees); matrix_basis =
 T(location) R(rotation) S(neutral scale). Bones that are not controls keep their neutral basis; only the
-controls' subtrees are recomputed (the rest of the pose is constant).
+controls' subtrees are recomputed (the rest of the pose is constant). Shape-key rows (a space with
+`key_names`): value = space.key_neutral + d[0], clipped to the rig model's slider range (as the renderer
+clips it), mapped to the model's keys by name; keys the space lacks stay at the model's neutral. An explicit
+`shape_keys` (B, S) argument (the model's key order) replaces the key rows' values for all keys.
 """
 
 from __future__ import annotations
@@ -55,7 +58,9 @@ DENSE_MAX = 1 << 24  # vertices x bones up to which the weights are also kept as
 
 
 class TorchRigModel(torch.nn.Module):
-    """forward(u (B, C, 6), shape_keys (B, S) or None) -> world vertices (B, V, 3); project(world) -> pixels."""
+    """forward(u (B, C, 6), shape_keys (B, S) or None) -> world vertices (B, V, 3); project(world) -> pixels.
+
+    Raises ValueError when the space has a shape-key row the rig model lacks."""
 
     def __init__(self, model: RigModel, space: ControlSpace, device="cpu", dtype=torch.float64,
                  camera: dict | None = None, vertices: np.ndarray | None = None):
@@ -65,7 +70,14 @@ class TorchRigModel(torch.nn.Module):
         t = lambda a: torch.as_tensor(np.asarray(a, np.float64), dtype=dtype, device=self.device)  # noqa: E731
         nb = len(model.bone_names)
         rest, parent, fixed = model.bone_rest, model.bone_parent, model.bone_fixed
-        self.ctrl = [model.bone_index(n) for n in space.names]
+        self.n_bones = space.n_bones  # rows 0..n_bones-1 of u are bones, the rest shape keys
+        self.ctrl = [model.bone_index(n) for n in space.names[:self.n_bones]]
+        key_names = list(space.key_names)
+        lacking = [k for k in key_names if k not in model.shape_keys]
+        if lacking:
+            raise ValueError(f"the rig model has no shape key {', '.join(lacking[:4])} (known: "
+                             f"{', '.join(model.shape_keys[:8]) or 'none'}): register the rig again")
+        self.key_cols = [model.shape_keys.index(k) for k in key_names]  # model key of each key row
         ctrl_of = {b: c for c, b in enumerate(self.ctrl)}
         # bones to recompute: the controls and their descendants (bones whose pose is exported as fixed stay)
         moving = np.zeros(nb, bool)
@@ -108,6 +120,14 @@ class TorchRigModel(torch.nn.Module):
         self.register_buffer("p_arm", t(p_arm), persistent=False)
         self.register_buffer("key_delta", t(keys), persistent=False)  # (S, V, 3)
         self.register_buffer("key_neutral", t(model.key_neutral), persistent=False)
+        # key rows: value = the space's neutral value + delta, clipped to the model's slider range, written into
+        # the model's key order at key_cols (the other keys stay at the model's neutral)
+        kc = np.asarray(self.key_cols, np.int64)
+        key_range = np.asarray(model.key_range, np.float64).reshape(-1, 2)
+        self.register_buffer("key_cols_t", torch.as_tensor(kc, device=self.device), persistent=False)
+        self.register_buffer("row_key_neutral", t(space.key_neutral), persistent=False)
+        self.register_buffer("row_key_min", t(key_range[kc, 0]), persistent=False)
+        self.register_buffer("row_key_max", t(key_range[kc, 1]), persistent=False)
         self.register_buffer("w", t(model.weight_value[rows]), persistent=False)
         self.register_buffer("w_rest", t(1.0 - model.weight_value[rows].sum(axis=1)), persistent=False)
         self.register_buffer("w_idx", torch.as_tensor(model.weight_index[rows], device=self.device), persistent=False)
@@ -127,8 +147,10 @@ class TorchRigModel(torch.nn.Module):
         return torch.where(self.free, self.lo + u * (self.hi - self.lo), torch.zeros_like(u))
 
     def control_basis(self, u: torch.Tensor) -> torch.Tensor:
-        """(B, C, 4, 4) matrix_basis of the controls."""
+        """(B, C, 4, 4) matrix_basis of the controls (the bone rows of u)."""
         d = self.deltas(u)
+        if self.key_cols:
+            d = d[..., :self.n_bones, :]
         loc = self.loc0 + d[..., :3]
         q = quat_mul(self.rot0.expand(d.shape[:-1] + (4,)), euler_xyz_to_quat(d[..., 3:]))
         rs = quat_to_matrix(q) * self.scale0[:, None, :]
@@ -163,6 +185,10 @@ class TorchRigModel(torch.nn.Module):
         sel = slice(None) if rows is None else torch.as_tensor(np.asarray(rows, np.int64), device=self.device)
         skin = self.skin_matrices(u)  # (B, nb, 4, 4)
         p = self.p_arm[sel].expand(u.shape[0], -1, -1)
+        if shape_keys is None and self.key_cols:  # the values of u's key rows
+            value = self.row_key_neutral + self.deltas(u)[:, self.n_bones:, 0]  # (B, K)
+            value = torch.clamp(value, self.row_key_min, self.row_key_max)  # full gradient on the bounds
+            shape_keys = self.key_neutral.expand(u.shape[0], -1).index_copy(1, self.key_cols_t, value)  # (B, S)
         if shape_keys is not None and self.key_delta.shape[0]:
             sk = torch.as_tensor(shape_keys, dtype=self.dtype, device=self.device).reshape(u.shape[0], -1)
             p = p + torch.einsum("bs,svi->bvi", sk - self.key_neutral, self.key_delta[:, sel])

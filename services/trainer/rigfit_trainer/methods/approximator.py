@@ -3,12 +3,12 @@
     Method(passes=2, start_interval=1.0, min_step=1/64, impact_tree=reg.impact_tree).fit(target, space, render, budget)
 
 For each control, in impact-tree order (parents before children: a depth-first walk of `impact_tree`;
-controls the tree does not name follow in the space's order), and each of its 6 axes that is free, in the
-unit range: the interval of width w (first `start_interval`) is centred on the axis's current value; its
-minimum, centre and maximum (clipped to [0, 1]) are rendered in ONE batch and compared with the prepared
-target (`imaging.prepare` + `imaging.pixel_loss`); the best becomes the new centre and w halves, until
-w < `min_step`. Then the next axis / control. `passes` repeats the whole walk, pass p starting from
-`start_interval * pass_shrink**p`.
+controls the tree does not name follow in the space's order; the space's shape-key rows come last), and each
+of its 6 axes that is free (a shape-key row: axis 0, its value), in the unit range: the interval of width w
+(first `start_interval`) is centred on the axis's current value; its minimum, centre and maximum (clipped to
+[0, 1]) are rendered in ONE batch and compared with the prepared target (`imaging.prepare` +
+`imaging.pixel_loss`); the best becomes the new centre and w halves, until w < `min_step`. Then the next axis /
+control. `passes` repeats the whole walk, pass p starting from `start_interval * pass_shrink**p`.
 
 Contract (see base.py): returns Tracker.result(...) with the best parameters seen (never worse than `init`,
 which is rendered first); stops with "budget" / "stopped" when the Tracker says so, else "converged". A batch
@@ -136,7 +136,8 @@ class Method:
             return tracker.result(why)
         (loss,) = score(tracker, goal, [u])
         tracker.iterations += 1
-        order = impact_order(space.names, o["impact_tree"])
+        nb = space.n_bones  # bone rows in impact-tree order, then the shape-key rows (not in the tree)
+        order = impact_order(space.names[:nb], o["impact_tree"]) + list(range(nb, len(space.names)))
         for p in range(int(o["passes"])):
             w0 = o["start_interval"] * o["pass_shrink"] ** p
             for c in order:
