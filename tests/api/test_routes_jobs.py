@@ -422,7 +422,7 @@ def test_job_life_events_previews_and_animation(env):
     assert doc["format"] == "rigfit.animation/1" and "partial" not in doc
     assert (doc["fps"], doc["start_frame"], doc["armature"]) == (30.0, 10, "Armature")
     assert doc["rig_sha256"] == env["rig"]["registration"]["rig"]["sha256"]
-    assert doc["registration_bundle"] == bundle_id(reg_dir) and doc["method"] == "approximator"
+    assert doc["registration_bundle"] == bundle_id(reg_dir) and doc["method"] == "flow"  # the default: exact rig model
     assert [(f["frame"], f["source"], f["loss"]) for f in doc["frames"]] == [(10, "0.png", 0.25), (12, "2.png", 0.5)]
     assert doc["frames"][0]["bones"]["jaw"]["rotation_quaternion"] == [1.0, 0.0, 0.0, 0.0]
 

@@ -113,7 +113,9 @@ def test_fits_a_sequence_once_with_previews(world, pool):
 
 def test_cancel_stops_the_fit_within_seconds(world, pool):
     w = world
-    job = make_job(w, pool, [jaw_open(w["space"])], {"budget": {"renders": 100000, "seconds": 600}})
+    # a fit that runs until stopped: the approximator with an unreachable budget (flow converges in < 1 s)
+    job = make_job(w, pool, [jaw_open(w["space"])], {"method": "approximator",
+                                                      "budget": {"renders": 100000, "seconds": 600}})
     nxt = make_job(w, pool, [w["space"].neutral()], {"budget": {"renders": 10}})  # claimed after `job` (older)
     stop, th = start(w, pool, lease_s=1.5)  # from here on only the trainer uses the pool (it is one socket)
     try:
@@ -135,7 +137,9 @@ def test_cancel_stops_the_fit_within_seconds(world, pool):
 
 def test_shutdown_requeues_the_frame_in_flight(world, pool):
     w = world
-    job = make_job(w, pool, [jaw_open(w["space"])], {"budget": {"renders": 100000, "seconds": 600}})
+    # a fit that runs until stopped: the approximator with an unreachable budget (flow converges in < 1 s)
+    job = make_job(w, pool, [jaw_open(w["space"])], {"method": "approximator",
+                                                      "budget": {"renders": 100000, "seconds": 600}})
     stop, th = start(w, pool)
     wait(lambda: w["store"].frames(job)[0].state == "active", 60, "the frame to be claimed")
     time.sleep(1.0)
