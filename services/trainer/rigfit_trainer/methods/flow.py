@@ -39,7 +39,8 @@ Each pass:
    `min_step` ("converged").
 
 `self.similarity` holds the S of the best fit (the head's 2D motion; not exported: `head_motion` is not
-supported yet). Setup per (reg_dir, controls) is cached in the process (rig model, face and rigid vertices).
+supported yet). Shape-key rows of the space (params.py) are parameters like any other: the rig model moves the vertices
+by their deltas. Setup per (reg_dir, controls) is cached in the process (rig model, face and rigid vertices).
 
 Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
 ratio2d 0.06 on the sample rig; with DIS flow 0.6); point z-buffer visibility (sparse meshes can leak hidden
@@ -154,7 +155,7 @@ class _Setup:
         return rows
 
     def pixels(self, us: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """u (B, C, 6) -> pixels (B, n, 2) of the vertex rows `rows` (no shape keys, no gradient)."""
+        """u (B, C, 6) -> pixels (B, n, 2) of the vertex rows `rows` (shape-key rows of u included; no gradient)."""
         import torch
 
         with torch.no_grad():
@@ -185,7 +186,7 @@ def setup_for(reg_dir, space: ControlSpace) -> _Setup:
         raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
                          f"rig_model.exact): {why}: use approximator")
     key = (str(folder.resolve()), npz.stat().st_mtime_ns, tuple(space.names),
-           space.lo.tobytes(), space.hi.tobytes())
+           space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
     if key not in _CACHE:
         if len(_CACHE) > 4:
             _CACHE.clear()
