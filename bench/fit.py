@@ -3,7 +3,7 @@
 
     .venv/bin/python bench/fit.py [--quick] [--rigs sample,kaiju,godette] [--methods neutral,oracle,approximator,...]
         [--kinds clean,degraded,warped] [--random N] [--seed S] [--budget-renders N] [--budget-seconds S]
-        [--out var/bench/fit.jsonl] [--work var/bench] [--save-targets DIR]
+        [--out var/bench/fit.jsonl] [--work var/bench] [--save-targets DIR] [--start neutral|encoder]
 
 Per rig: `rigfit register` (cached under WORK/reg), ground truths from bench/targets.py (N seeded random poses
 in the search space, hand-made expressions, VRM shape-key presets), their targets of each kind rendered through
@@ -21,6 +21,10 @@ the registration folder), skipped with a note if the module is missing. Fitted p
 keys (old rows included): per rig x method x kind x GT set (random / hand / shapekeys): n frames, n_ratio of them
 with ratios (nearly-neutral GTs count by abs error only), mean and worst ratio2d / ratio3d / abs error in % of the
 face height, s/frame, renders/frame.
+--start encoder starts each fit where `rigfit fit` starts a first frame with a prepared rig: the better of
+neutral and the start encoder's prediction (rigfit_trainer.fit.start_point; 1 render, counted and timed with
+the fit); a rig without start_encoder.pt gets one trained first (rigfit_trainer.start_encoder.prepare, its
+default budget; the time is printed). Use a separate --out: rows are keyed without the start.
 Exit status 1 if some frame failed.
 """
 from __future__ import annotations
@@ -41,7 +45,7 @@ import targets  # noqa: E402  (bench/targets.py)
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
-from rigfit_trainer.fit import method_for  # noqa: E402  (the options `rigfit fit` gives each method)
+from rigfit_trainer.fit import method_for, start_point  # noqa: E402  (as `rigfit fit` builds and starts methods)
 from rigfit_trainer.methods.base import Budget  # noqa: E402
 from rigfit_trainer.params import ControlSpace, key_neutrals  # noqa: E402
 
@@ -100,6 +104,23 @@ class RigRun:
         self.gt_faces = targets.face_set(self.reg_dir, [Pose()] + [g.pose for g in self.gts], self.cache,
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None
+        self.encoder = None
+        if args.start == "encoder":  # the rig's prepared start encoder (rigfit prepare), trained here if absent
+            from rigfit_trainer.fit import load_encoder
+            from rigfit_trainer.start_encoder import prepare
+
+            self.encoder = load_encoder(self.reg_dir, self.space)
+            if self.encoder is None:
+                t0 = time.monotonic()
+                self.encoder = prepare(self.reg_dir, self.space, lambda us: self.render_poses(self.space.to_poses(us)))
+                print(f"{name}: start encoder prepared in {time.monotonic() - t0:.1f} s "
+                      f"({self.encoder.meta['renders']} renders, {self.encoder.meta['seconds_train']:.0f} s training)",
+                      file=sys.stderr)
+
+    def neutral_img(self) -> np.ndarray:
+        if self._neutral_img is None:
+            self.target(0, "clean")
+        return self._neutral_img
 
     def rig(self):
         if self._rig is None:
@@ -141,9 +162,14 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
     target = run.target(i, kind)
     render = lambda us: run.render_poses(run.space.to_poses(us))  # noqa: E731
     t0 = time.monotonic()
-    res = method_for(method, {}, run.reg, run.reg_dir).fit(target, run.space, render, budget, init=run.space.neutral())
-    return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders),
-            "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations)}
+    init, extra = run.space.neutral(), 0
+    if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
+        init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
+        extra = 1
+    res = method_for(method, {}, run.reg, run.reg_dir).fit(target, run.space, render, budget, init=init)
+    return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
+            "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations),
+            "start": "encoder" if run.encoder is not None else "neutral"}
 
 
 def flush(run: RigRun, pending: list[tuple[dict, int]], out: Path, rows: dict) -> None:
@@ -199,6 +225,8 @@ def parse_args(argv):
     ap.add_argument("--budget-renders", type=int, default=None)
     ap.add_argument("--budget-seconds", type=float, default=None)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--start", choices=("neutral", "encoder"), default="neutral",
+                    help="where fits start: neutral, or the rig's start encoder (rigfit prepare; trained if absent)")
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/fit.jsonl")
     ap.add_argument("--work", type=Path, default=REPO / "var/bench", help="registrations and vertex caches")
     ap.add_argument("--save-targets", type=Path, default=None, help="write every target frame as PNG here")

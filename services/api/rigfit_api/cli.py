@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("rig", metavar="RIG_OR_REG", help="a rig file or a registration folder")
     f.add_argument("frames", nargs="+", metavar="FRAME")
     f.add_argument("--out", required=True, metavar="ANIM", help=".json, .fbx, .bvh, .glb or .blend")
-    f.add_argument("--method", metavar="NAME", help="approximator (default), cmaes, autoencoder or flow (needs an exact rig model)")
+    f.add_argument("--method", metavar="NAME", help="flow (the default for rigs with an exact rig model), approximator (the default for the others), cmaes or autoencoder")
     f.add_argument("--workers", type=int, default=2, metavar="N", help="render workers of the embedded pool")
     f.add_argument("--broker", metavar="ADDR", help="use an existing render pool instead of starting one")
     f.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
@@ -87,6 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--start-frame", type=int, default=0, metavar="K")
     f.add_argument("--options", metavar="JSON", help='job options, e.g. {"budget": {"renders": 300}}')
     f.add_argument("--preview", metavar="SHEET.png", help="also write target | fit | difference per frame")
+
+    pr = add("prepare", "train the rig's start encoder (faster, better first guesses for every fit)")
+    pr.add_argument("reg", metavar="REG_DIR", help="a registration folder (from rigfit register)")
+    pr.add_argument("--renders", type=int, default=2000, metavar="N", help="training renders (default 2000)")
+    pr.add_argument("--seconds", type=float, default=60.0, metavar="S", help="training time (default 60)")
+    pr.add_argument("--workers", type=int, default=2, metavar="N", help="render workers of the embedded pool")
+    pr.add_argument("--broker", metavar="ADDR", help="use an existing render pool instead of starting one")
+    pr.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
 
     b = add("broker", "the render broker between clients and render workers")
     b.add_argument("--bind", required=True, metavar="ADDR", help="e.g. tcp://127.0.0.1:5555")
@@ -167,6 +175,11 @@ def _run(args: argparse.Namespace) -> int:
         return run_fit(args.rig, args.frames, args.out, method=args.method, options=args.options,
                        workers=args.workers, broker=args.broker, curve_dir=args.curve_dir, fps=args.fps,
                        start_frame=args.start_frame, preview=args.preview)
+    if args.command == "prepare":
+        from rigfit_trainer.cli_prepare import run_prepare
+
+        return run_prepare(args.reg, renders=args.renders, seconds=args.seconds, workers=args.workers,
+                           broker=args.broker, curve_dir=args.curve_dir)
     if args.command == "broker":
         import signal
         import threading

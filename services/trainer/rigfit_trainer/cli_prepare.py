@@ -1,0 +1,61 @@
+"""`rigfit prepare REG_DIR [--renders N] [--seconds S] [--workers N | --broker ADDR]`: the per-rig preparation
+of the fast fit (issue 6 item 5). Trains the start encoder (rigfit_trainer.start_encoder) on renders of random
+poses through the embedded pool or an existing one and writes REG_DIR/start_encoder.pt; `rigfit fit` and the
+gateway's trainers then use it by themselves (its prediction for each frame is a candidate start). Prints a
+JSON summary (renders, seconds of rendering and training, held-out loss). Needs a registration folder: the
+encoder belongs to it (a re-registered rig makes it stale, and it is ignored).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+
+from rigfit_proto.errors import RigfitError
+from rigfit_proto.protocol import MAX_POSES
+from rigfit_proto.registration import FILENAME, Registration
+
+from .params import ControlSpace
+
+
+def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, workers: int = 2,
+                broker: str | None = None, curve_dir: str | None = None, seed: int = 0) -> int:
+    folder = Path(reg_dir)
+    if not (folder / FILENAME).is_file():
+        raise RigfitError(f"{folder} is not a registration folder (no {FILENAME}): run `rigfit register` first")
+    if renders < 1 or seconds <= 0:
+        raise RigfitError("--renders must be at least 1 and --seconds above 0")
+    reg = Registration.load(folder)
+    space = ControlSpace(reg)
+    if space.dim == 0:
+        raise RigfitError("the registration has no free facial control or shape key to prepare for")
+    from .start_encoder import prepare
+
+    t0 = time.monotonic()
+    with contextlib.ExitStack() as stack:
+        if broker:
+            from rigfit_proto.client import RenderPool
+            from rigfit_proto.curve import client_security
+
+            security = client_security(curve_dir, "client") if curve_dir else None
+            pool = stack.enter_context(RenderPool(broker, security=security))
+        else:
+            from .local_pool import LocalPool
+
+            local = stack.enter_context(LocalPool(workers=workers))
+            pool = stack.enter_context(local.client())
+        rig = pool.add_rig(folder)
+        n = max(workers, 1)
+
+        def render(us):  # a list spread over the workers, in batches of <= MAX_POSES
+            poses = space.to_poses(us)
+            step = min(MAX_POSES, max(1, -(-len(poses) // n)))
+            return [img for b in pool.render_batches(rig, [poses[i:i + step] for i in range(0, len(poses), step)])
+                    for img in b]
+
+        enc = prepare(folder, space, render, renders=renders, seconds=seconds, seed=seed)
+    print(json.dumps({"start_encoder": str(folder / "start_encoder.pt"), "seconds": round(time.monotonic() - t0, 1),
+                      **{k: v for k, v in enc.meta.items() if isinstance(v, (int, float, str))}}, indent=1))
+    return 0
