@@ -73,8 +73,10 @@ def test_sigkill_mid_batch_is_resent_and_answered_once(tmp_path):
 
 
 def test_batch_that_kills_two_workers_fails_cleanly(tmp_path):
+    # two deaths, each noticed after the heartbeat liveness, plus the resend: a loaded 2-core machine (CI
+    # measured) can take over 20 s; the client's timeout must not win the race with the broker's verdict
     with running_broker() as broker, fake_workers(broker.address, 2, tmp=tmp_path) as procs, \
-            RenderPool(broker.address, timeout_s=20) as pool:
+            RenderPool(broker.address, timeout_s=90) as pool:
         wait_for(pool, workers=2)
         rig = pool.add_rig(fake_registration(tmp_path / "reg"))
         with pytest.raises(RenderPoolError) as err:

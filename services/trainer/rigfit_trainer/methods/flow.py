@@ -29,7 +29,10 @@ Each pass:
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
-   IRLS iterations on it); the next render measures what the linearisation missed. Optional
+   IRLS iterations on it); the next render measures what the linearisation missed. Optional (`sparsity` > 0,
+   off by default): a group-sparsity prior, `sparsity` * sum over control rows of |u_c - init_c| (IRLS), so
+   that few controls move; measured on godette with its 15 shape-key rows it did not separate keys from bones
+   (clean hand 0.26 / random 0.76 at 0.01, against 0.25 / 0.69 without). Optional
    (`photometric` > 0, off by default): a photometric term through the rig model (the target's intensity at
    each moved visible vertex against the view's where it was). Measured on the sample rig it recovers a pure
    shift but moves the controls on textureless skin (ratio2d 0.65 / 1.0 against flow's 0.62 / 0.64), so it
@@ -66,6 +69,7 @@ DEFAULTS = {
     "lm_iters": 30,  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
     "huber": 1.0,  # px: robust loss threshold on the 2D reprojection residual
     "prior": 3e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
+    "sparsity": 0.0,  # px^2 per unit |u_c|: group-sparsity pull of each control row toward the start (few controls move)
     "blur": 1.5,  # Gaussian sigma (px) before flow; 0: none
     "dis_preset": "medium",  # OpenCV DIS preset: ultrafast, fast, medium
     "fb_tol": 1.5,  # px: forward-backward flow consistency tolerance (0 or None: no check)
@@ -396,14 +400,20 @@ class Method:
             g_ref = float(np.median(gmag[gmag > 1e-3])) if (gmag > 1e-3).any() else 1.0
             delta_p = float(o["photo_huber"])
 
+        lam_g, eps_g = float(o["sparsity"]), 0.02
+        row_of = np.unique(fi[:, 0], return_inverse=True)[1]  # each free parameter's control row (0..rows-1)
+        n_rows = int(row_of.max()) + 1 if len(row_of) else 0
+
         def rnorm(res):  # sqrt(r^T M r) per flow point
             return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
 
-        def model(xv, sv):  # (n, 2) view pixels and their Jacobian (n, 2, D + 4) of the linearised model
+        def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4)], linearised
             qq = q + jq @ (xv - x)
             a_, b_ = 1.0 + sv[2], sv[3]
             rel = qq - c
             px = c + sv[:2] + np.stack([a_ * rel[:, 0] - b_ * rel[:, 1], b_ * rel[:, 0] + a_ * rel[:, 1]], 1)
+            if not want_jac:
+                return px, None
             jx = np.stack([a_ * jq[:, 0] - b_ * jq[:, 1], b_ * jq[:, 0] + a_ * jq[:, 1]], 1)  # (n, 2, D)
             one, zero = np.ones(len(rel)), np.zeros(len(rel))
             js = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
@@ -414,12 +424,17 @@ class Method:
             return np.where(r <= dl, 0.5 * r * r, dl * (r - 0.5 * dl)), np.where(r <= dl, 1.0, dl / np.maximum(r, 1e-12))
 
         def terms(xv, sv, want_jac):
-            px, jac = model(xv, sv)
-            total = 0.5 * lam * np.sum((xv - x0) ** 2) + 0.5 * np.sum(lam_sim * (sv - sim_ref) ** 2)
+            px, jac = model(xv, sv, want_jac)
+            dx = xv - x0
+            total = 0.5 * lam * np.sum(dx ** 2) + 0.5 * np.sum(lam_sim * (sv - sim_ref) ** 2)
+            if lam_g > 0:  # group sparsity: lam_g * sum_c sqrt(|dx_c|^2 + eps^2), c = control rows
+                norms = np.sqrt(np.bincount(row_of, dx ** 2, minlength=n_rows) + eps_g ** 2)
+                total += lam_g * float(norms.sum())
             hess = grad = None
             if want_jac:
-                hess = np.diag(np.concatenate([np.full(d, lam), lam_sim]))
-                grad = np.concatenate([lam * (xv - x0), lam_sim * (sv - sim_ref)])
+                diag = np.full(d, lam) + (lam_g / norms[row_of] if lam_g > 0 else 0.0)  # IRLS weights
+                hess = np.diag(np.concatenate([diag, lam_sim]))
+                grad = np.concatenate([diag * dx, lam_sim * (sv - sim_ref)])
             if len(idx):
                 res = px[fpos] - goal
                 r = rnorm(res)
@@ -428,7 +443,7 @@ class Method:
                 if want_jac:
                     jf = jac[fpos]
                     mj = np.einsum("nab,nbd->nad", mats * wt[:, None, None], jf)
-                    hess += np.einsum("nad,nae->de", jf, mj) / n_f
+                    hess += jf.reshape(-1, jf.shape[2]).T @ mj.reshape(-1, jf.shape[2]) / n_f
                     grad += np.einsum("nad,na->d", mj, res) / n_f
             if photo is not None and len(pidx):
                 vals = _sample(field, px[ppos])  # (n, 3): intensity, d/dx, d/dy
