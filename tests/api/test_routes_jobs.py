@@ -292,10 +292,13 @@ def test_options(env):
     assert ok.status_code == 202, ok.text
     assert ok.json()["options"] == {"method": "cmaes", "budget": {"renders": 50}, "bones": ["jaw", "lip.T"]}
     assert env["store"].get_job(None, ok.json()["id"]).options == ok.json()["options"]
+    head = post_job(env, [("a.png", png(), "image/png")],  # the head bone is a name `bones` may hold (head_motion)
+                    options=json.dumps({"bones": ["jaw", "head"], "head_motion": True}))
+    assert head.status_code == 202, head.text
     before = snapshot(env)
     for options, status, code, needle in [
             ('{"smoothing": 1.5}', 400, "bad_options", "smoothing"),
-            ('{"head_motion": true}', 422, "option_unsupported", "head_motion"),
+            ('{"head_motion": "maybe"}', 400, "bad_options", "head_motion"),
             ('{"colour": "red"}', 422, "option_unsupported", "colour"),
             ("{not json", 400, "bad_options", "JSON"),
             ("[1, 2]", 400, "bad_options", "object"),

@@ -4,8 +4,9 @@
 - a clean single expression (the jaw opened to 80% of its range) is recovered to ratio2d < 0.15
   (rigfit_renderer.metric, the contract's metric);
 - a damaged copy of the neutral frame (colour gain and offset, blur, a 2 px shift, noise, JPEG: this test's
-  own damage, not the bench's) gives a pose near neutral (ratio of its face motion to the jaw-open motion
-  below 0.1), with no flag;
+  own damage, not the bench's) gives (nearly) the neutral pose: with head_motion false the face moves by
+  below 10% of the jaw-open motion; with the default head_motion the 2 px shift is the head's to explain, and
+  the expression (the pose without the head bone) stays within 0.5 px of neutral on average; no flag;
 - a blank frame and a noise frame are flagged (no_face or low_confidence) and hold the neutral pose;
 - confidence is in [0, 1] and high on the clean target.
 """
@@ -59,6 +60,7 @@ def test_default_fit_recovers_flags_and_holds(registered, tmp_path):
                   ("noise.png", rng.integers(0, 256, target.shape, dtype=np.uint8))]
         # one frame per call: each starts from neutral (a sequence would warm-start from the previous fit)
         docs = [fit_frames(folder, [f], parse_options(None), pool).animation for f in frames]
+        still = fit_frames(folder, [frames[1]], parse_options('{"head_motion": false}'), pool).animation["frames"][0]
     assert all(d["method"] == "flow" for d in docs)
     jaw, quiet, blank, noise = (d["frames"][0] for d in docs)
     for f in (jaw, quiet, blank, noise):
@@ -68,16 +70,23 @@ def test_default_fit_recovers_flags_and_holds(registered, tmp_path):
     assert blank["flags"] and set(blank["flags"]) <= {"no_face", "low_confidence"}, blank
     assert noise["flags"] and set(noise["flags"]) <= {"no_face", "low_confidence"}, noise
     neutral_pose = space.to_pose(space.neutral()).model_dump(mode="json")
+    head = reg.head_bone
+    assert head in quiet["bones"], "head_motion is on by default: the head bone is fitted"
+    expression = {b: ch for b, ch in quiet["bones"].items() if b != head}  # the face without the head's motion
     poses = [neutral_pose, space.to_pose(gt).model_dump(mode="json")] + \
-        [{"bones": f["bones"], "shape_keys": f["shape_keys"]} for f in (jaw, quiet, blank, noise)]
+        [{"bones": f["bones"], "shape_keys": f["shape_keys"]} for f in (jaw, blank, noise)] + \
+        [{"bones": expression, "shape_keys": quiet["shape_keys"]}, {"bones": still["bones"], "shape_keys": {}}]
     (tmp_path / "poses.json").write_text(json.dumps(poses))
     run_python(["-m", "rigfit_renderer.metric", folder, tmp_path / "poses.json", tmp_path / "faces.npz"], timeout=120)
     m = ratios_from_npz(tmp_path / "faces.npz", fit=2, gt=1, neutral=0)
     print(f"default fit of the opened jaw: ratio2d {m['ratio2d']:.3f}, ratio3d {m['ratio3d']:.3f}, "
           f"confidence {jaw['confidence']}; damaged neutral confidence {quiet['confidence']}")
     assert m["ratio2d"] < 0.15, m
-    # the damaged neutral frame: its fitted face moves by < 10% of what the opened jaw moves
-    q = ratios_from_npz(tmp_path / "faces.npz", fit=3, gt=0, neutral=1)  # |fit - neutral| / |gt - neutral|
-    assert q["ratio2d"] < 0.1, q
-    for i in (4, 5):  # blank and noise hold neutral exactly
+    # the damaged neutral frame without head motion: the fitted face moves by < 10% of what the opened jaw
+    # moves; with it (the default) the expression stays within half a pixel of neutral on average
+    q = ratios_from_npz(tmp_path / "faces.npz", fit=6, gt=0, neutral=1)  # |fit - neutral| / |gt - neutral|
+    assert q["ratio2d"] < 0.1 and still["flags"] == [], (q, still["flags"])
+    e = ratios_from_npz(tmp_path / "faces.npz", fit=5, gt=0, neutral=1)
+    assert e["abs2d_px"] < 0.5, e
+    for i in (3, 4):  # blank and noise hold neutral exactly
         assert ratios_from_npz(tmp_path / "faces.npz", fit=i, gt=0, neutral=1)["ratio2d"] < 1e-6

@@ -64,7 +64,7 @@ def test_fit_single_frame_to_fbx_with_expressiveness(targets, tmp_path):
 @pytest.mark.parametrize("args, words", [
     (["--method", "magic"], "magic"),
     (["--options", '{"smoothing": 2}'], "smoothing"),
-    (["--options", '{"head_motion": true}'], "option_unsupported"),
+    (["--options", '{"head_motion": "maybe"}'], "head_motion"),
 ])
 def test_fit_refuses_bad_options(targets, tmp_path, args, words):
     folder, frames = targets

@@ -15,7 +15,7 @@ def test_defaults_and_method_flag():
 @pytest.mark.parametrize("text, code, words", [
     ('{"colour": 1}', "option_unsupported", "colour"),
     ('{"smoothing": 1.5}', "bad_options", "smoothing"),
-    ('{"head_motion": true}', "option_unsupported", "head_motion"),
+    ('{"head_motion": "maybe"}', "bad_options", "head_motion"),
     ('{"method": "magic"}', "bad_options", "magic"),
     ('{"expressiveness": 3}', "bad_options", "expressiveness"),
     ('{"budget": {"renders": -1}}', "bad_options", "renders"),
@@ -27,6 +27,12 @@ def test_refusals(text, code, words):
     with pytest.raises(OptionError) as e:
         parse_options(text)
     assert e.value.code == code and words in e.value.message
+
+
+def test_head_motion_is_on_by_default():
+    assert parse_options(None).head_motion is True
+    assert parse_options('{"head_motion": false}').head_motion is False
+    assert parse_options('{"head_motion": true}').head_motion is True
 
 
 def test_smoothing_is_accepted():

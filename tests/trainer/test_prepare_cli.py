@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from rigfit_proto.registration import Registration
-from rigfit_trainer.fit import load_encoder, start_point
+from rigfit_trainer.fit import head_for, load_encoder, start_point
+from rigfit_trainer.options import parse_options
 from rigfit_trainer.params import ControlSpace
 from test_fit_cli import rigfit
 
@@ -32,14 +33,16 @@ def test_prepare_needs_a_registration_folder(tmp_path):
 def test_prepare_writes_an_encoder_the_fit_uses(registered, tmp_path):
     folder = tmp_path / "reg"
     shutil.copytree(registered("sample"), folder)
-    space = ControlSpace(Registration.load(folder))
-    assert load_encoder(folder, space) is None
+    reg = Registration.load(folder)
+    space = ControlSpace(reg, head=head_for(reg, folder, parse_options(None)))  # a default fit's space
+    assert space.head_row is not None and load_encoder(folder, space) is None
     proc = rigfit("prepare", folder, "--renders", 150, "--seconds", 5, "--workers", 1, timeout=300)
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["renders"] == 150 and summary["seconds_train"] > 0 and (folder / "start_encoder.pt").is_file()
     enc = load_encoder(folder, space)
     assert enc is not None
+    assert load_encoder(folder, ControlSpace(reg)) is None  # another space (no head row): stale, not used
     target = np.zeros((256, 256, 3), np.uint8)
     u = enc.predict(target)
     assert u.shape == space.shape and (u >= 0).all() and (u <= 1).all()

@@ -246,7 +246,10 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             head_bone=head, forward_axis=forward, facial_controls=facial, excluded_bones=excluded,
             shape_keys=shape_keys, camera=camera, render=settings, rig_model=None, warnings=warnings,
             impact_tree=_impact_tree(head, controls, tree),
-            skinned_meshes=meshes, face_height=face_height, scene_file=SCENE_FILE, neutral_image="neutral.png")
+            skinned_meshes=meshes, face_height=face_height, scene_file=SCENE_FILE, neutral_image="neutral.png",
+            # what the trainer's head row (job option head_motion) needs to know of the head's location channel
+            head_channels={"use_connect": bool(arm.data.bones[head].use_connect),
+                           "use_local_location": bool(arm.data.bones[head].use_local_location)})
         out.mkdir(parents=True, exist_ok=True)
         try:
             bpy.ops.file.pack_all()

@@ -3,7 +3,9 @@ of the fast fit (issue 6 item 5). Trains the start encoder (rigfit_trainer.start
 poses through the embedded pool or an existing one and writes REG_DIR/start_encoder.pt; `rigfit fit` and the
 gateway's trainers then use it by themselves (its prediction for each frame is a candidate start). Prints a
 JSON summary (renders, seconds of rendering and training, held-out loss). Needs a registration folder: the
-encoder belongs to it (a re-registered rig makes it stale, and it is ignored).
+encoder belongs to it (a re-registered rig makes it stale, and it is ignored). It is trained for the space
+of a default fit (all facial controls, shape keys, the head row of head_motion): a job fitting another
+space (the `bones` option, head_motion false) finds it stale and starts without it.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import FILENAME, Registration
 
+from .fit import head_for
+from .options import parse_options
 from .params import ControlSpace
 
 
@@ -28,7 +32,7 @@ def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, wor
     if renders < 1 or seconds <= 0:
         raise RigfitError("--renders must be at least 1 and --seconds above 0")
     reg = Registration.load(folder)
-    space = ControlSpace(reg)
+    space = ControlSpace(reg, head=head_for(reg, folder, parse_options(None)))  # the space a default fit uses
     if space.dim == 0:
         raise RigfitError("the registration has no free facial control or shape key to prepare for")
     from .start_encoder import prepare

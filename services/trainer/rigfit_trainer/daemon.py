@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,7 @@ from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
 from .confidence import FaceCheck
-from .fit import fit_frame, method_for, start_point
+from .fit import fit_frame, head_for, load_encoder, method_for, start_point
 from .options import OptionError, parse_options, resolve_method
 from .params import ControlSpace
 
@@ -55,7 +55,8 @@ class FrameFailed(RigfitError):
 class _Rig:
     reg: Registration
     handle: object  # the pool's rig handle (pool.add_rig)
-    neutral: dict  # control names tuple -> (neutral render, its FaceCheck), per ControlSpace
+    neutral: dict  # control names tuple -> (neutral render, its FaceCheck, start encoder or None), per ControlSpace
+    heads: dict = field(default_factory=dict)  # head_motion -> its head row (fit.head_for), read once
 
 
 def _read_frame(path: Path) -> np.ndarray:
@@ -132,7 +133,9 @@ class Trainer:
             raise FrameFailed(f"job options: {e.message}") from None
         rig = self._rig(claim.reg_path)
         try:
-            space = ControlSpace(rig.reg, opts.bones)
+            if opts.head_motion not in rig.heads:
+                rig.heads[opts.head_motion] = head_for(rig.reg, self.data / claim.reg_path, opts)
+            space = ControlSpace(rig.reg, opts.bones, head=rig.heads[opts.head_motion])
         except ValueError as e:
             raise FrameFailed(str(e)) from None
         target = _read_frame(self.data / claim.frame_path)
@@ -148,13 +151,13 @@ class Trainer:
         key = tuple(space.names)
         if key not in rig.neutral:
             img = render([space.neutral()])[0]
-            rig.neutral[key] = (img, FaceCheck(img))
-        neutral_img, check = rig.neutral[key]
+            rig.neutral[key] = (img, FaceCheck(img), load_encoder(self.data / claim.reg_path, space))
+        neutral_img, check, encoder = rig.neutral[key]
         prev = None
         if claim.prev_result and claim.prev_result.get("bones"):
             prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness,
                                    shape_keys=claim.prev_result.get("shape_keys"))
-        init = start_point(space, render, target, prev, neutral_img)
+        init = start_point(space, render, target, prev, neutral_img, encoder)
         try:
             method = method_for(resolve_method(opts.method, rig.reg), opts.method_options, rig.reg,
                                 self.data / claim.reg_path)

@@ -2,7 +2,8 @@
 
 fit_frames(reg_dir, frames, options, pool) renders through a RenderPool (embedded or remote: one code
 path), fits every frame in order with the chosen method (a single frame starts from neutral; each next
-frame warm-starts from the previous fit) and returns the animation document (format rigfit.animation/1)
+frame warm-starts from the previous fit; with a prepared start encoder, `rigfit prepare`, its prediction for
+the frame is a candidate start too) and returns the animation document (format rigfit.animation/1)
 plus the frames it could not fit. Ground truth never enters here.
 
 Every frame (here and in the gateway's trainer) goes through `fit_frame`: a target that does not look like
@@ -15,6 +16,7 @@ yields a wild pose (rigfit_trainer.confidence). With `smoothing` > 0 the finishe
 from __future__ import annotations
 
 import importlib
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -34,8 +36,25 @@ from .frames import FrameError
 from .imaging import pixel_loss, prepare
 from .methods.base import FitResult, Progress
 from .options import JobOptions, resolve_method
-from .params import ControlSpace
+from .params import ControlSpace, HeadRow, head_row
 from .smoothing import smooth_frames
+
+
+log = logging.getLogger("rigfit.fit")
+
+
+def head_for(reg: Registration, reg_dir: str | Path, options: JobOptions) -> HeadRow | None:
+    """The head row to fit (job option `head_motion`), or None. A rig without one (no rig model, a constrained
+    head bone: params.head_row) is fitted without it: a warning in the log, not a failure."""
+    if not options.head_motion:
+        return None
+    why: list[str] = []
+    head = head_row(reg, reg_dir, why)
+    if head is None:
+        log.warning("head_motion: the head is not fitted (the face is): %s", "; ".join(why))
+    elif head.note:
+        log.warning("head_motion: %s", head.note)
+    return head
 
 
 def load_method(name: str, options: dict):
@@ -60,15 +79,26 @@ def method_for(name: str, options: dict, reg: Registration, reg_dir: str | Path)
 
 
 def start_point(space: ControlSpace, render, target: np.ndarray, prev: np.ndarray | None,
-                neutral_img: np.ndarray) -> np.ndarray:
-    """Where a frame's fit starts: the previous frame's fit `prev` (a warm start), unless it is None, neutral,
-    or its render is further from `target` than the neutral render is (then neutral). One render at most."""
-    if prev is None or np.array_equal(prev, space.neutral()):
-        return space.neutral()
+                neutral_img: np.ndarray, encoder=None) -> np.ndarray:
+    """Where a frame's fit starts: the best by pixel loss of neutral, the previous frame's fit `prev` (a warm
+    start; None or neutral: none) and the prepared start encoder's prediction for the target (`encoder`, a
+    rigfit_trainer.start_encoder.StartEncoder, or None). One batch of at most 2 renders (none for neutral)."""
+    neutral = space.neutral()
+    cands = [c for c in (prev, encoder.predict(target) if encoder is not None else None)
+             if c is not None and not np.array_equal(c, neutral)]
+    if not cands:
+        return neutral
     goal = prepare(target)
-    if pixel_loss(prepare(render([prev])[0]), goal) > pixel_loss(prepare(neutral_img), goal):
-        return space.neutral()
-    return prev
+    losses = [pixel_loss(prepare(img), goal) for img in render(cands)]
+    best = int(np.argmin(losses))
+    return cands[best] if losses[best] < pixel_loss(prepare(neutral_img), goal) else neutral
+
+
+def load_encoder(reg_dir: str | Path, space: ControlSpace):
+    """The registration's prepared start encoder for this space (`rigfit prepare`), or None."""
+    from .start_encoder import load
+
+    return load(reg_dir, space)
 
 
 @dataclass
@@ -125,7 +155,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
                keep_previews: bool = False) -> FitOutcome:
     """Fit every frame; a frame that fails (unreadable, wrong size, refused by the pool) is named, not fatal."""
     reg = Registration.load(reg_dir)
-    space = ControlSpace(reg, options.bones)
+    space = ControlSpace(reg, options.bones, head=head_for(reg, reg_dir, options))
     rig = pool.add_rig(reg_dir)
 
     def render(us: list[np.ndarray]) -> list[np.ndarray]:
@@ -137,6 +167,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
     method = method_for(name, options.method_options, reg, reg_dir)
     (neutral_img,) = render([space.neutral()])
     check = FaceCheck(neutral_img)
+    encoder = load_encoder(reg_dir, space)
     out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
            "fps": fps, "start_frame": start_frame, "frames": [],
            "registration_bundle": bundle_id(reg_dir), "method": name}
@@ -151,7 +182,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
         source, target = item
         t0 = time.monotonic()
         try:
-            init = start_point(space, render, target, u_prev if n else None, neutral_img)
+            init = start_point(space, render, target, u_prev if n else None, neutral_img, encoder)
             result = fit_frame(method, check, target, space, render, options.to_budget(), init, stop, on_progress)
         except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others
             outcome.failed.append((source, f"{type(e).__name__}: {e}"))

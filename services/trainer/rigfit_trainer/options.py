@@ -4,8 +4,10 @@
  "smoothing": 0..1, "expressiveness": 0..2, "head_motion": true|false}
 `method` left out means DEFAULT_METHOD ("flow") for a rig with an exact rig model and FALLBACK_METHOD
 ("approximator", render-only) otherwise: `resolve_method`. `smoothing` > 0 smooths the finished sequence
-(rigfit_trainer.smoothing, zero-phase). This version stabilises the head in 2D but does not export head
-motion: `head_motion: true` is refused with option_unsupported (never ignored silently).
+(rigfit_trainer.smoothing, zero-phase). `head_motion` (default true) fits the head bone's rotation and
+location beside the facial controls and exports them (one more bone row: rigfit_trainer.params.head_row);
+false fits the face only (the head stays neutral). A rig whose head row cannot be built (no rig model, or a
+head bone that follows constraints) is fitted without it, with a warning in the log.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ class JobOptions(BaseModel):
     bones: list[str] | None = None
     smoothing: float = Field(0.0, ge=0.0, le=1.0)
     expressiveness: float = Field(1.0, ge=0.0, le=2.0)
-    head_motion: bool = False
+    head_motion: bool = True  # fit and export the head bone's motion (params.head_row)
     method_options: dict[str, Any] = Field(default_factory=dict)  # passed to the method (rigfit extension)
 
     @field_validator("method")
@@ -84,9 +86,6 @@ def parse_options(text: str | dict | None, method: str | None = None) -> JobOpti
         opts = JobOptions.model_validate(raw)
     except ValidationError as e:
         raise OptionError("bad_options", validation_summary(e)) from None
-    if opts.head_motion:
-        raise OptionError("option_unsupported", "head_motion is not supported yet: the head is stabilised in 2D "
-                          "but only facial controls are fitted and exported")
     return opts
 
 

@@ -1,9 +1,10 @@
-"""The fitting parameters: one row of 6 values in the unit range per facial control, then one row per
-registered shape key (no bpy, no torch).
+"""The fitting parameters: one row of 6 values in the unit range per facial control, the head row (job option
+`head_motion`), then one row per registered shape key (no bpy, no torch).
 
-Rows (`ControlSpace.names`, in this order): the facial controls (`bone_names`, registration order), then the
-registered shape keys (`key_names`, "Mesh/Key", registration order; hybrid rigs such as godette move most of
-the face with keys). u is always a (C, 6) array, so every method treats both kinds of rows alike.
+Rows (`ControlSpace.names`, in this order): the facial controls (registration order), the head bone if the
+space has a head row (`bone_names` are these bone rows), then the registered shape keys (`key_names`,
+"Mesh/Key", registration order; hybrid rigs such as godette move most of the face with keys). u is always a
+(C, 6) array, so every method treats both kinds of rows alike.
 
 Bone row c: axes 0-2 are location deltas (metres, bone-local) and 3-5 rotation deltas (Euler XYZ, degrees),
 each mapped linearly from u in [0, 1] to its search-space range [lo, hi] (CONTRACT.md):
@@ -19,11 +20,33 @@ the `key_neutral` argument ({"Mesh/Key": value}, e.g. `key_neutrals(reg_dir)`, r
 rig_model.npz `key_neutral`), else a `neutral` field of the registration's shape-key entry (an optional
 extension field), else 0.0 (the usual case: glTF / VRM / FBX imports leave keys at 0). A wrong neutral value
 is still rendered consistently (values are absolute), but u_neutral then is not the neutral face.
+
+Head row (`head=HeadRow`, job option `head_motion`): the head bone (registration `head_bone`) as one more bone
+row, the LAST bone row (after the facial controls, before the key rows; `space.head_row` is its index, None
+without one). It maps like any bone row (location = neutral + delta, rotation = q_neutral * q(Euler XYZ
+deltas), absolute channels in the pose's `bones`); its neutral channels and ranges come from `head_row(reg,
+reg_dir)`, which reads them from the registration's rig_model.npz (the head bone's neutral matrix_basis:
+location = its translation, rotation = the quaternion of its rotation part with the scale removed).
+Its search space (bone-local axes; rigs orient their head bones differently, so no axis is privileged):
+rotation HEAD_ROTATION_DEG (35 degrees) each way on X, Y and Z; location HEAD_LOCATION_FRACTION (0.15) of the
+head's size each way on each axis. The npz holds no bone lengths, so the size is the largest extent (armature
+units, the unit of pose-bone locations) of the neutral mesh's vertices that the head bone and the bones below
+it deform (subtree weight >= 0.5, else > 0, else all vertices): the registration's `face_height`, measured in
+armature space. With an orthographic camera (every registration's), a location axis within about 25 degrees of
+the view direction (|cos| > HEAD_DEPTH_COS) is locked: moving the head along it does not change the image, so no
+method could fit it (it would only drift). Location is locked (range [0, 0]) as well where Blender ignores it:
+a head bone connected to its parent or not using local location (registration `head_channels`, written at
+registration; older registrations lack it and the head is taken as unconnected, as glTF / VRM imports make
+their bones). No head row (head_row returns None, with the reason) without a readable rig model, when the head
+bone is not in it, or when the rig model takes the head's pose as exported (`bone_fixed`: constraints or
+drivers). Bones below the head that the rig model fixes do not follow the head there (HeadRow.note says so;
+the renders, and so render-only methods, are right).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -74,52 +97,155 @@ def key_neutrals(reg_dir: str | Path) -> dict[str, float]:
         return {}
 
 
+HEAD_ROTATION_DEG = 35.0  # each way, each bone-local axis
+HEAD_LOCATION_FRACTION = 0.15  # of the head's size (largest extent of what it deforms), each way, each axis
+HEAD_DEPTH_COS = 0.9  # a location axis this aligned with an orthographic camera's view direction is locked
+
+
+@dataclass(frozen=True)
+class HeadRow:
+    """The head bone's row of a ControlSpace: neutral channels and search space (module docstring)."""
+
+    name: str
+    location: tuple[float, float, float]  # neutral pose-bone location
+    rotation_quaternion: tuple[float, float, float, float]  # neutral, w first
+    lo: tuple[float, ...]  # (6,) delta ranges: location (armature units), Euler XYZ (degrees)
+    hi: tuple[float, ...]
+    note: str | None = field(default=None, compare=False)  # a caveat for the log (bones that do not follow it)
+
+
+def _matrix_quat(r: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix -> w-first unit quaternion with w >= 0 (from its largest component: accurate at
+    any angle)."""
+    t = 1.0 + np.array([r[0, 0] + r[1, 1] + r[2, 2], r[0, 0] - r[1, 1] - r[2, 2],
+                        -r[0, 0] + r[1, 1] - r[2, 2], -r[0, 0] - r[1, 1] + r[2, 2]])
+    i = int(np.argmax(t))
+    m = 2 * np.sqrt(t[i])
+    q = np.array([[t[0], r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]],
+                  [r[2, 1] - r[1, 2], t[1], r[0, 1] + r[1, 0], r[0, 2] + r[2, 0]],
+                  [r[0, 2] - r[2, 0], r[0, 1] + r[1, 0], t[2], r[1, 2] + r[2, 1]],
+                  [r[1, 0] - r[0, 1], r[0, 2] + r[2, 0], r[1, 2] + r[2, 1], t[3]]][i]) / m
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def head_row(reg: Registration, reg_dir: str | Path, why: list[str] | None = None) -> HeadRow | None:
+    """The head row of the registration in `reg_dir` (module docstring), or None when there is none to fit:
+    no (readable) rig model, the head bone is not in it, or the rig model takes the head's pose as exported
+    (`bone_fixed`: constraints or drivers). The reason for None is appended to `why` (a list) when given."""
+    from rigfit_proto.rig_model import RigModel, RigModelError, evaluate, pose_matrices
+
+    def none(reason: str) -> None:
+        if why is not None:
+            why.append(reason)
+        return None
+
+    name = reg.head_bone
+    try:
+        model = RigModel.load(reg_dir)
+    except RigModelError as e:
+        return none(f"no rig model to read the head bone's neutral channels from ({e})")
+    if name not in model.bones:
+        return none(f"head bone {name!r} is not in the rig model")
+    b = model.bone_index(name)
+    if model.bone_fixed[b]:
+        return none(f"head bone {name!r} follows constraints or drivers: its own channels are not its pose")
+    basis = model.bone_basis[b]
+    scale = np.linalg.norm(basis[:3, :3], axis=0)
+    if not np.all(scale > 1e-12):
+        return none(f"head bone {name!r} has a zero scale")
+    rot = _matrix_quat(basis[:3, :3] / scale)
+    below = {b}
+    for i in range(b + 1, len(model.bone_names)):
+        if int(model.bone_parent[i]) in below:
+            below.add(i)
+    fixed = [model.bones[i] for i in sorted(below) if model.bone_fixed[i]]
+    # the head's size: the extent of what it and the bones below it deform, in armature space
+    sub = np.where(np.isin(model.weight_index, sorted(below)), model.weight_value, 0.0).sum(axis=1)
+    pick = sub >= 0.5 if (sub >= 0.5).any() else sub > 0
+    pts = np.concatenate(evaluate(model)) if model.n_vertices else np.zeros((0, 3))
+    inv_arm = np.linalg.inv(model.armature_world)
+    pts = pts @ inv_arm[:3, :3].T + inv_arm[:3, 3]
+    pts = pts[pick] if pick.any() else pts
+    size = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
+    d = np.full(3, HEAD_LOCATION_FRACTION * size)
+    channels = (reg.model_extra or {}).get("head_channels") or {}
+    if channels.get("use_connect") or channels.get("use_local_location") is False:
+        d[:] = 0.0  # Blender ignores (connected) or applies in armature space (non-local) the head's location
+    if reg.camera.type == "ORTHO":  # the axes the location moves along, in world space, against the view
+        frame = model.armature_world[:3, :3] @ (pose_matrices(model)[b] @ np.linalg.inv(basis))[:3, :3]
+        frame = frame / np.maximum(np.linalg.norm(frame, axis=0), 1e-12)
+        view = -np.asarray(reg.camera.matrix_world, np.float64)[:3, 2]
+        d[np.abs(view @ frame) / max(np.linalg.norm(view), 1e-12) > HEAD_DEPTH_COS] = 0.0
+    r = HEAD_ROTATION_DEG
+    note = None
+    if fixed:
+        note = (f"{len(fixed)} bone(s) below the head bone follow constraints or drivers "
+                f"({', '.join(fixed[:4])}): the rig model holds them at their neutral pose when the head moves")
+    return HeadRow(name=name, location=tuple(map(float, basis[:3, 3])), rotation_quaternion=tuple(map(float, rot)),
+                   lo=(*map(float, 0.0 - d), -r, -r, -r), hi=(*map(float, d), r, r, r), note=note)
+
+
 class ControlSpace:
     """The parameter space of a registration: facial-control rows, then shape-key rows (module docstring).
 
-    ControlSpace(reg, bones=None, shape_keys=True, key_neutral=None):
-      bones: None (every facial control, and every registered shape key if `shape_keys`), or the names to fit:
-        facial controls and/or "Mesh/Key" shape keys (ValueError for an unknown name, or for a key when
-        `shape_keys` is False);
+    ControlSpace(reg, bones=None, shape_keys=True, key_neutral=None, head=None):
+      bones: None (every facial control, the head row if `head`, and every registered shape key if
+        `shape_keys`), or the names to fit: facial controls, the head bone (only with `head`; left out: no head
+        row) and/or "Mesh/Key" shape keys (ValueError for an unknown name, or for a key when `shape_keys` is
+        False);
       shape_keys: False gives a bones-only space (the layout before shape keys);
-      key_neutral: {"Mesh/Key": neutral value} (see the module docstring; missing keys: 0.0).
+      key_neutral: {"Mesh/Key": neutral value} (see the module docstring; missing keys: 0.0);
+      head: None (no head row: the layout before head motion) or a HeadRow (`head_row(reg, reg_dir)`).
 
-    Attributes: names (row names: bone_names + key_names), bone_names, key_names, n_bones (rows 0..n_bones-1
-    are bones), lo / hi / free / u_neutral (C, 6), neutral_loc (n_bones, 3), neutral_rot (n_bones, 4),
-    key_neutral (K,) and key_range (K, 2) of the key rows.
+    Attributes: names (row names: bone_names + key_names), bone_names (the controls, then the head if any),
+    key_names, n_bones (rows 0..n_bones-1 are bones, the head row included), head_row (its index, or None),
+    lo / hi / free / u_neutral (C, 6), neutral_loc (n_bones, 3), neutral_rot (n_bones, 4), key_neutral (K,)
+    and key_range (K, 2) of the key rows.
     """
 
     key_names: list[str] | tuple = ()  # class defaults: a space made without __init__ (tests) is bones-only
     key_neutral = np.zeros(0)
     key_range = np.zeros((0, 2))
+    head_row: int | None = None
 
     def __init__(self, reg: Registration, bones: list[str] | None = None, shape_keys: bool = True,
-                 key_neutral: Mapping[str, float] | None = None):
+                 key_neutral: Mapping[str, float] | None = None, head: HeadRow | None = None):
         controls = reg.facial_controls
         keys = list(reg.shape_keys)
+        if head is not None and head.name in {c.name for c in controls}:
+            raise ValueError(f"head bone {head.name!r} is also a facial control")
         if bones is not None:
             wanted = set(bones)
-            known = {c.name for c in controls}
+            known = {c.name for c in controls} | ({head.name} if head is not None else set())
             key_known = {f"{k.mesh}/{k.name}" for k in keys}
             unknown = [b for b in bones if b not in known and b not in key_known]
             if unknown:
+                hint = (f" (the head bone {reg.head_bone!r} is fitted with head_motion)"
+                        if head is None and reg.head_bone in unknown else "")
                 raise ValueError(f"not facial controls or registered shape keys (\"Mesh/Key\") of this registration: "
-                                 f"{', '.join(unknown)}")
+                                 f"{', '.join(unknown)}{hint}")
             if not shape_keys and wanted & key_known - known:
                 raise ValueError(f"shape keys are not fitted here (shape_keys=False): "
                                  f"{', '.join(b for b in bones if b in key_known and b not in known)}")
             controls = [c for c in controls if c.name in wanted]
             keys = [k for k in keys if f"{k.mesh}/{k.name}" in wanted]
+            if head is not None and head.name not in wanted:
+                head = None
         if not shape_keys:
             keys = []
         missing = [c.name for c in controls if c.neutral is None]
         if missing:
             raise ValueError(f"registration.json has no neutral channels for {', '.join(missing[:3])}: register again")
         self.key_names = [f"{k.mesh}/{k.name}" for k in keys]
-        self.names = [c.name for c in controls] + self.key_names
+        heads = [head] if head is not None else []
+        self.names = [c.name for c in controls] + [h.name for h in heads] + self.key_names
+        self.head_row = len(controls) if head is not None else None
         ss = [c.search_space for c in controls]
-        lo = np.array([[r[0] for r in s.location] + [r[0] for r in s.rotation_euler_deg] for s in ss]).reshape(-1, 6)
-        hi = np.array([[r[1] for r in s.location] + [r[1] for r in s.rotation_euler_deg] for s in ss]).reshape(-1, 6)
+        lo = np.array([[r[0] for r in s.location] + [r[0] for r in s.rotation_euler_deg] for s in ss]
+                      + [list(h.lo) for h in heads]).reshape(-1, 6)
+        hi = np.array([[r[1] for r in s.location] + [r[1] for r in s.rotation_euler_deg] for s in ss]
+                      + [list(h.hi) for h in heads]).reshape(-1, 6)
         self.key_range = np.array([k.range for k in keys], np.float64).reshape(-1, 2)
         given = dict(key_neutral or {})
         self.key_neutral = np.clip(np.array([float(given.get(n, (k.model_extra or {}).get("neutral") or 0.0))
@@ -134,8 +260,10 @@ class ControlSpace:
         self.free = self.hi > self.lo  # (C, 6)
         span = np.where(self.free, self.hi - self.lo, 1.0)
         self.u_neutral = np.where(self.free, -self.lo / span, 0.5)  # (C, 6)
-        self.neutral_loc = np.array([c.neutral.location for c in controls], np.float64).reshape(-1, 3)
-        self.neutral_rot = np.array([c.neutral.rotation_quaternion for c in controls], np.float64).reshape(-1, 4)
+        self.neutral_loc = np.array([c.neutral.location for c in controls] + [h.location for h in heads],
+                                    np.float64).reshape(-1, 3)
+        self.neutral_rot = np.array([c.neutral.rotation_quaternion for c in controls]
+                                    + [h.rotation_quaternion for h in heads], np.float64).reshape(-1, 4)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -3,7 +3,8 @@
     Method(passes=2, start_interval=1.0, min_step=1/64, impact_tree=reg.impact_tree).fit(target, space, render, budget)
 
 For each control, in impact-tree order (parents before children: a depth-first walk of `impact_tree`;
-controls the tree does not name follow in the space's order; the space's shape-key rows come last), and each
+controls the tree does not name follow in the space's order; the space's head row, the parent of all, comes
+first and its shape-key rows last), and each
 of its 6 axes that is free (a shape-key row: axis 0, its value), in the unit range: the interval of width w
 (first `start_interval`) is centred on the axis's current value; its minimum, centre and maximum (clipped to
 [0, 1]) are rendered in ONE batch and compared with the prepared target (`imaging.prepare` +
@@ -136,8 +137,12 @@ class Method:
             return tracker.result(why)
         (loss,) = score(tracker, goal, [u])
         tracker.iterations += 1
-        nb = space.n_bones  # bone rows in impact-tree order, then the shape-key rows (not in the tree)
+        # the head row first (every control hangs below it), the other bone rows in impact-tree order, then the
+        # shape-key rows (not in the tree)
+        nb, head = space.n_bones, getattr(space, "head_row", None)
         order = impact_order(space.names[:nb], o["impact_tree"]) + list(range(nb, len(space.names)))
+        if head is not None:
+            order = [head] + [i for i in order if i != head]
         for p in range(int(o["passes"])):
             w0 = o["start_interval"] * o["pass_shrink"] ** p
             for c in order:

@@ -23,7 +23,7 @@ Each pass:
    by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
    residual r is measured as sqrt(r^T M r), M = T / (tr T + `aperture` * median tr T), T the view's
    structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
-3. stabilise (`similarity` 1): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
+3. stabilise (`similarity` 1, no head row): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
    jointly with the controls lets expressions leak into it; rigid vertices cannot smile. Rigs with fewer
    than 20 usable rigid points solve S jointly instead (weak prior).
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
@@ -41,8 +41,11 @@ Each pass:
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step` ("converged").
 
-`self.similarity` holds the S of the best fit (the head's 2D motion; not exported: `head_motion` is not
-supported yet). Shape-key rows of the space (params.py) are parameters like any other: the rig model moves the vertices
+`self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
+space (params.HeadRow: the job option head_motion, on by default) there is no S: the head bone's rotation and
+location are parameters like the others, and the rigid vertices (no facial control moves them, the head
+does) join the face vertices in the solve, where their flow constrains the head; face, rigid vertices and
+face height are found from the facial controls alone. Shape-key rows of the space (params.py) are parameters like any other: the rig model moves the vertices
 by their deltas. Setup per (reg_dir, controls) is cached in the process (rig model, face and rigid vertices).
 
 Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
@@ -107,6 +110,9 @@ class _Setup:
         model = RigModel.load(reg_dir)
         self.full = TorchRigModel(model, space, camera=self.camera)
         free = np.argwhere(space.free)
+        head = getattr(space, "head_row", None)
+        self.has_head = head is not None
+        free = free[free[:, 0] != head] if head is not None else free  # face / rigid: by the facial controls
         with torch.no_grad():
             rest = self.full(torch.as_tensor(space.neutral()[None])).numpy()[0]
             ext = rest.max(0) - rest.min(0)
@@ -150,6 +156,12 @@ class _Setup:
 
     def rows(self, tol: float) -> np.ndarray:
         return np.flatnonzero(self._moved > tol * self.face_height)
+
+    def solve_rows(self, tol: float) -> np.ndarray:
+        """The rows the solve uses: the face rows, and with a head row in the space also the rigid ones (the
+        skull's flow is what constrains the head)."""
+        rows = self.face_rows(tol)
+        return np.union1d(rows, self.rigid) if self.has_head else rows
 
     def face_rows(self, tol: float) -> np.ndarray:
         """Rows of the vertices some control moves by more than tol face heights (ValueError if none)."""
@@ -318,10 +330,10 @@ class Method:
                 mats = np.broadcast_to(np.eye(2), (len(idx), 2, 2)).copy()
             return idx, (p + f)[idx], mats
 
-        rows = s.face_rows(o["face_tol"])
+        rows = s.solve_rows(o["face_tol"])
         idx, goal, mats = points(rows)
         rigid = None
-        if o["similarity"] > 0 and len(s.rigid):
+        if o["similarity"] > 0 and len(s.rigid) and not s.has_head:
             r_idx, r_goal, r_mats = points(s.rigid)
             rigid = (q_all[s.rigid][r_idx], r_goal, r_mats)
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
@@ -372,7 +384,7 @@ class Method:
         where it was, divided by the median target gradient: px-like units) times `photometric`.
         Returns (new u, new similarity)."""
         o = self.options
-        face = s.face_rows(o["face_tol"])
+        face = s.solve_rows(o["face_tol"])
         pidx = photo["idx"] if photo is not None else np.zeros(0, np.int64)
         both = np.union1d(idx, pidx)
         fpos, ppos = np.searchsorted(both, idx), np.searchsorted(both, pidx)
@@ -381,7 +393,7 @@ class Method:
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
         d, n_f, n_p = len(x), max(len(idx), 1), max(len(pidx), 1)
         lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
-        sim_on = o["similarity"] > 0 and not fixed_sim
+        sim_on = o["similarity"] > 0 and not fixed_sim and not s.has_head  # a head row: the head moves instead
         lam_sim = np.array([1e-4, 1e-4, 1e-4 * s.scale_px ** 2, 1e-4 * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         sim_ref = np.zeros(4) if sim_on else sim.astype(np.float64)  # fixed: held where it is
         # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box

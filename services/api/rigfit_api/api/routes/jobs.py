@@ -103,11 +103,12 @@ def _options(text: str | None, registration: dict) -> dict:
         raise ApiError(422 if e.code == "option_unsupported" else 400, e.code, e.message) from None
     if opts.bones is not None:
         known = {c.get("name") for c in registration.get("facial_controls", []) if isinstance(c, dict)}
+        known.add(registration.get("head_bone"))  # the head row (head_motion)
         known |= {f"{k.get('mesh')}/{k.get('name')}" for k in registration.get("shape_keys", []) if isinstance(k, dict)}
         unknown = [b for b in opts.bones if b not in known]
         if unknown:
-            raise BadRequest(f"options.bones: not facial controls or shape keys (Mesh/Key) of this rig: "
-                             f"{', '.join(map(str, unknown[:10]))}", "bad_options")
+            raise BadRequest(f"options.bones: not facial controls, the head bone or shape keys (Mesh/Key) of this "
+                             f"rig: {', '.join(map(str, unknown[:10]))}", "bad_options")
     return opts.model_dump(mode="json", exclude_unset=True)
 
 
