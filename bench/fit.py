@@ -21,6 +21,9 @@ the registration folder), skipped with a note if the module is missing. Fitted p
 keys (old rows included): per rig x method x kind x GT set (random / hand / shapekeys): n frames, n_ratio of them
 with ratios (nearly-neutral GTs count by abs error only), mean and worst ratio2d / ratio3d / abs error in % of the
 face height, s/frame, renders/frame.
+--head-motion adds a seeded head pose (within 30% of the head row's range, params.head_row) to every GT and
+fits the space with the head row (as `rigfit fit`'s default head_motion does); the metric then includes the
+head's motion (face vertices in world space). Use a separate --out.
 --start encoder starts each fit where `rigfit fit` starts a first frame with a prepared rig: the better of
 neutral and the start encoder's prediction (rigfit_trainer.fit.start_point; 1 render, counted and timed with
 the fit); a rig without start_encoder.pt gets one trained first (rigfit_trainer.start_encoder.prepare, its
@@ -47,7 +50,7 @@ from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
 from rigfit_trainer.fit import method_for, start_point  # noqa: E402  (as `rigfit fit` builds and starts methods)
 from rigfit_trainer.methods.base import Budget  # noqa: E402
-from rigfit_trainer.params import ControlSpace, key_neutrals  # noqa: E402
+from rigfit_trainer.params import ControlSpace, head_row, key_neutrals  # noqa: E402
 
 REPO = targets.REPO
 PSEUDO = ("neutral", "oracle")
@@ -96,11 +99,26 @@ class RigRun:
         self.name, self.args, self.pool = name, args, pool
         self.reg_dir = targets.register(name, args.work)
         self.reg = Registration.load(self.reg_dir)
-        self.space = ControlSpace(self.reg, key_neutral=key_neutrals(self.reg_dir))  # what methods fit: bones + keys
+        head = head_row(self.reg, self.reg_dir) if args.head_motion else None
+        if args.head_motion and head is None:
+            raise SystemExit(f"{name}: --head-motion: the rig has no fittable head row (params.head_row)")
+        # what methods fit: bones + keys (+ the head row with --head-motion)
+        self.space = ControlSpace(self.reg, key_neutral=key_neutrals(self.reg_dir), head=head)
         self.cache = args.work / "work" / name
         # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
         self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
                                          args.random, args.seed, self.cache, QUICK_EXPRESSIONS if args.quick else None)
+        if head is not None:  # every GT also moves the head: seeded, within 30% of the head row's range
+            hr = self.space.head_row
+            moved = []
+            for g in self.gts:
+                u = self.space.neutral()
+                rng = np.random.default_rng([args.seed, zlib.crc32(g.name.encode()), 99])
+                u[hr] = np.clip(u[hr] + np.where(self.space.free[hr], rng.uniform(-0.3, 0.3, 6), 0.0), 0, 1)
+                ch = self.space.to_pose(u).bones[head.name]
+                moved.append(targets.GT(g.name, g.set, Pose(bones={**g.pose.bones, head.name: ch},
+                                                            shape_keys=g.pose.shape_keys), None))
+            self.gts = moved
         self.gt_faces = targets.face_set(self.reg_dir, [Pose()] + [g.pose for g in self.gts], self.cache,
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None
@@ -225,6 +243,8 @@ def parse_args(argv):
     ap.add_argument("--budget-renders", type=int, default=None)
     ap.add_argument("--budget-seconds", type=float, default=None)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--head-motion", action="store_true",
+                    help="every GT also moves the head (seeded, 30%% of the head row's range); methods fit the head row")
     ap.add_argument("--start", choices=("neutral", "encoder"), default="neutral",
                     help="where fits start: neutral, or the rig's start encoder (rigfit prepare; trained if absent)")
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/fit.jsonl")
