@@ -40,6 +40,21 @@ def _registration(src: Path, stack: contextlib.ExitStack) -> Path:
     return folder
 
 
+def open_pool(stack: contextlib.ExitStack, *, workers: int, broker: str | None = None, curve_dir: str | None = None):
+    """A RenderPool client for the command's lifetime (`stack`): an existing pool at `broker` (CURVE keys from
+    `curve_dir`), else an embedded one with `workers` render workers."""
+    if broker:
+        from rigfit_proto.client import RenderPool
+        from rigfit_proto.curve import client_security
+
+        security = client_security(curve_dir, "client") if curve_dir else None
+        return stack.enter_context(RenderPool(broker, security=security))
+    from .local_pool import LocalPool
+
+    local = stack.enter_context(LocalPool(workers=workers))
+    return stack.enter_context(local.client())
+
+
 def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".json":
@@ -69,17 +84,7 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
         reg = Registration.load(reg_dir)
         items, video_fps = read_frames(frames, reg.camera.resolution, reg.render.background)
         items = list(items)
-        if broker:
-            from rigfit_proto.client import RenderPool
-            from rigfit_proto.curve import client_security
-
-            security = client_security(curve_dir, "client") if curve_dir else None
-            pool = stack.enter_context(RenderPool(broker, security=security))
-        else:
-            from .local_pool import LocalPool
-
-            local = stack.enter_context(LocalPool(workers=workers))
-            pool = stack.enter_context(local.client())
+        pool = open_pool(stack, workers=workers, broker=broker, curve_dir=curve_dir)
         bar = ProgressBar(len(items), opts.to_budget().renders)
         try:
             outcome = fit_frames(reg_dir, items, opts, pool, fps=video_fps or fps or 24.0, start_frame=start_frame,

@@ -19,6 +19,7 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import FILENAME, Registration
 
+from .cli_fit import open_pool
 from .fit import head_for
 from .options import parse_options
 from .params import ControlSpace
@@ -39,17 +40,7 @@ def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, wor
 
     t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
-        if broker:
-            from rigfit_proto.client import RenderPool
-            from rigfit_proto.curve import client_security
-
-            security = client_security(curve_dir, "client") if curve_dir else None
-            pool = stack.enter_context(RenderPool(broker, security=security))
-        else:
-            from .local_pool import LocalPool
-
-            local = stack.enter_context(LocalPool(workers=workers))
-            pool = stack.enter_context(local.client())
+        pool = open_pool(stack, workers=workers, broker=broker, curve_dir=curve_dir)
         rig = pool.add_rig(folder)
         n = max(workers, 1)
 

@@ -29,14 +29,10 @@ Each pass:
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
-   IRLS iterations on it); the next render measures what the linearisation missed. Optional (`sparsity` > 0,
-   off by default): a group-sparsity prior, `sparsity` * sum over control rows of |u_c - init_c| (IRLS), so
-   that few controls move; measured on godette with its 15 shape-key rows it did not separate keys from bones
-   (clean hand 0.26 / random 0.76 at 0.01, against 0.25 / 0.69 without). Optional
-   (`photometric` > 0, off by default): a photometric term through the rig model (the target's intensity at
-   each moved visible vertex against the view's where it was). Measured on the sample rig it recovers a pure
-   shift but moves the controls on textureless skin (ratio2d 0.65 / 1.0 against flow's 0.62 / 0.64), so it
-   stays off.
+   IRLS iterations on it); the next render measures what the linearisation missed. Tried and removed
+   (measured worse, session note of 2026-12-15): a photometric term through the rig model (sample clean
+   random / hand 0.65 / 1.02 against 0.62 / 0.64: it moves controls on textureless skin) and a group-sparsity
+   prior per control row (godette with its shape-key rows: no gain).
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step` ("converged").
@@ -72,7 +68,6 @@ DEFAULTS = {
     "lm_iters": 30,  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
     "huber": 1.0,  # px: robust loss threshold on the 2D reprojection residual
     "prior": 3e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
-    "sparsity": 0.0,  # px^2 per unit |u_c|: group-sparsity pull of each control row toward the start (few controls move)
     "blur": 1.5,  # Gaussian sigma (px) before flow; 0: none
     "dis_preset": "medium",  # OpenCV DIS preset: ultrafast, fast, medium
     "fb_tol": 1.5,  # px: forward-backward flow consistency tolerance (0 or None: no check)
@@ -84,9 +79,6 @@ DEFAULTS = {
     "max_points": 1500,  # correspondences per solve at most (an even subsample of the valid ones)
     "aperture": 1.0,  # structure-tensor weighting of the residual (x its median trace); 0: plain 2D residual
     "tensor_sigma": 2.0,  # px: structure tensor window
-    "photometric": 0.0,  # weight of the photometric term (0: flow only)
-    "photo_blur": 1.5,  # px: extra Gaussian blur of the normalised images for the photometric term
-    "photo_huber": 0.5,  # robust threshold of the photometric residual (in px-like units)
     "stab_min_px": 0.5,  # px: a stabilisation that moves the face by less is noise (kept as it was)
     "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
 }
@@ -285,8 +277,7 @@ class Method:
         """Flow from the current view (the render at u moved by the similarity `sim`) to the target, sampled at
         visible vertices -> (face: indices into the face rows of those with a consistent flow, their flow
         goals (n, 2) in the target, aperture weights M (n, 2, 2); rigid: the same for the head's vertices no
-        control moves, with their rig-model pixels before the similarity; photo: the photometric term's data
-        or None)."""
+        control moves, with their rig-model pixels before the similarity, or None)."""
         import cv2
         import torch
 
@@ -338,18 +329,7 @@ class Method:
             rigid = (q_all[s.rigid][r_idx], r_goal, r_mats)
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
                      "rigid": 0 if rigid is None else len(rigid[0])}
-        photo = None
-        if o["photometric"] > 0:
-            sig_p = float(o["photo_blur"])
-            ta = cv2.GaussianBlur(a.astype(np.float32), (0, 0), sig_p)  # (H, W) view, blurred further
-            tb = cv2.GaussianBlur(b.astype(np.float32), (0, 0), sig_p)
-            gx, gy = cv2.Sobel(tb, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(tb, cv2.CV_32F, 0, 1, ksize=3) / 8
-            pidx = np.flatnonzero(vis_all[rows])
-            if len(pidx) > o["max_points"]:
-                pidx = pidx[np.linspace(0, len(pidx) - 1, int(o["max_points"])).round().astype(np.int64)]
-            tmpl = _sample(ta[..., None], px_all[rows][pidx])[:, 0]
-            photo = {"idx": pidx, "template": tmpl, "field": np.dstack([tb, gx, gy]).astype(np.float32)}
-        return (idx, goal, mats), rigid, photo
+        return (idx, goal, mats), rigid
 
     def _stabilise(self, s: _Setup, sim: np.ndarray, rigid) -> np.ndarray:
         """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
@@ -375,54 +355,34 @@ class Method:
         return x if change.max() >= float(self.options["stab_min_px"]) else sim
 
     def _solve(self, s: _Setup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
-               goal: np.ndarray, mats: np.ndarray, photo: dict | None = None, fixed_sim: bool = False
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton (Huber IRLS, prior toward u0) on the free parameters and the similarity, on the rig
-        model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the rest).
-        Terms: the flow goals of the face rows `idx` (aperture-weighted, px^2) and, with `photo`, the
-        photometric residual of its rows (target intensity at the moved vertex minus the view's intensity
-        where it was, divided by the median target gradient: px-like units) times `photometric`.
-        Returns (new u, new similarity)."""
+               goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
+        prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity,
+        on the rig model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the
+        rest). Returns (new u, new similarity)."""
         o = self.options
-        face = s.solve_rows(o["face_tol"])
-        pidx = photo["idx"] if photo is not None else np.zeros(0, np.int64)
-        both = np.union1d(idx, pidx)
-        fpos, ppos = np.searchsorted(both, idx), np.searchsorted(both, pidx)
         free = s.space.free
         fi = np.argwhere(free)
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
-        d, n_f, n_p = len(x), max(len(idx), 1), max(len(pidx), 1)
+        d, n = len(x), max(len(idx), 1)
         lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
         sim_on = o["similarity"] > 0 and not fixed_sim and not s.has_head  # a head row: the head moves instead
         lam_sim = np.array([1e-4, 1e-4, 1e-4 * s.scale_px ** 2, 1e-4 * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         sim_ref = np.zeros(4) if sim_on else sim.astype(np.float64)  # fixed: held where it is
+        reg = np.concatenate([np.full(d, lam), lam_sim])
         # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
         sign = np.where(x < 0.5, 1.0, -1.0)
         xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
         us = np.repeat(u[None], len(xs), axis=0)
         us[:, fi[:, 0], fi[:, 1]] = xs
-        qs = s.pixels(us, face[both])  # (D + 1, n, 2)
+        qs = s.pixels(us, s.solve_rows(o["face_tol"])[idx])  # (D + 1, n, 2)
         jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
         q = qs[0]
         c = np.asarray(s.centre, np.float64)
-        w_p = float(o["photometric"])
-        if photo is not None:
-            field, tmpl = photo["field"], photo["template"]
-            gmag = np.hypot(field[..., 1], field[..., 2])
-            g_ref = float(np.median(gmag[gmag > 1e-3])) if (gmag > 1e-3).any() else 1.0
-            delta_p = float(o["photo_huber"])
-
-        lam_g, eps_g = float(o["sparsity"]), 0.02
-        row_of = np.unique(fi[:, 0], return_inverse=True)[1]  # each free parameter's control row (0..rows-1)
-        n_rows = int(row_of.max()) + 1 if len(row_of) else 0
-
-        def rnorm(res):  # sqrt(r^T M r) per flow point
-            return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
 
         def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4)], linearised
-            qq = q + jq @ (xv - x)
+            rel = q + jq @ (xv - x) - c
             a_, b_ = 1.0 + sv[2], sv[3]
-            rel = qq - c
             px = c + sv[:2] + np.stack([a_ * rel[:, 0] - b_ * rel[:, 1], b_ * rel[:, 0] + a_ * rel[:, 1]], 1)
             if not want_jac:
                 return px, None
@@ -432,40 +392,19 @@ class Method:
                            np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
             return px, np.concatenate([jx, js], axis=2)
 
-        def huber(r, dl):
-            return np.where(r <= dl, 0.5 * r * r, dl * (r - 0.5 * dl)), np.where(r <= dl, 1.0, dl / np.maximum(r, 1e-12))
-
-        def terms(xv, sv, want_jac):
+        def terms(xv, sv, want_jac):  # (cost, its Gauss-Newton Hessian and gradient when want_jac)
             px, jac = model(xv, sv, want_jac)
-            dx = xv - x0
-            total = 0.5 * lam * np.sum(dx ** 2) + 0.5 * np.sum(lam_sim * (sv - sim_ref) ** 2)
-            if lam_g > 0:  # group sparsity: lam_g * sum_c sqrt(|dx_c|^2 + eps^2), c = control rows
-                norms = np.sqrt(np.bincount(row_of, dx ** 2, minlength=n_rows) + eps_g ** 2)
-                total += lam_g * float(norms.sum())
-            hess = grad = None
-            if want_jac:
-                diag = np.full(d, lam) + (lam_g / norms[row_of] if lam_g > 0 else 0.0)  # IRLS weights
-                hess = np.diag(np.concatenate([diag, lam_sim]))
-                grad = np.concatenate([diag * dx, lam_sim * (sv - sim_ref)])
-            if len(idx):
-                res = px[fpos] - goal
-                r = rnorm(res)
-                rho, wt = huber(r, delta)
-                total += float(rho.sum() / n_f)
-                if want_jac:
-                    jf = jac[fpos]
-                    mj = np.einsum("nab,nbd->nad", mats * wt[:, None, None], jf)
-                    hess += jf.reshape(-1, jf.shape[2]).T @ mj.reshape(-1, jf.shape[2]) / n_f
-                    grad += np.einsum("nad,na->d", mj, res) / n_f
-            if photo is not None and len(pidx):
-                vals = _sample(field, px[ppos])  # (n, 3): intensity, d/dx, d/dy
-                res = (vals[:, 0] - tmpl) / g_ref
-                rho, wt = huber(np.abs(res), delta_p)
-                total += w_p * float(rho.sum() / n_p)
-                if want_jac:
-                    jp = np.einsum("na,nad->nd", vals[:, 1:] / g_ref, jac[ppos])  # (n, D + 4)
-                    hess += w_p * (jp * wt[:, None]).T @ jp / n_p
-                    grad += w_p * (jp * (wt * res)[:, None]).sum(0) / n_p
+            dz = np.concatenate([xv - x0, sv - sim_ref])
+            res = px - goal  # (n, 2)
+            r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))  # |r|_M per point
+            rho = np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
+            total = float(rho.sum() / n + 0.5 * np.sum(reg * dz ** 2))
+            if not want_jac:
+                return total, None, None
+            wt = np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-12))  # IRLS weights
+            mj = np.einsum("nab,nbd->nad", mats * wt[:, None, None], jac)
+            hess = jac.reshape(-1, jac.shape[2]).T @ mj.reshape(-1, jac.shape[2]) / n + np.diag(reg)
+            grad = np.einsum("nad,na->d", mj, res) / n + reg * dz
             return total, hess, grad
 
         sv = sim.astype(np.float64).copy()
@@ -516,11 +455,11 @@ class Method:
             if (why := tracker.exhausted()) is not None:
                 return tracker.result(why)
             if pending is None:
-                (idx, goal_px, mats), rigid, photo = self._correspondences(s, cur, cur_sim, cur_view, target)
-                if len(idx) < 3 and (photo is None or len(photo["idx"]) < 3):
+                (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
+                if len(idx) < 3:
                     return tracker.result("converged")
                 stab = self._stabilise(s, cur_sim, rigid)
-                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, photo, fixed_sim=rigid is not None)
+                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
