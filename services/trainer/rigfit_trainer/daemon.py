@@ -37,7 +37,7 @@ from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
 from .confidence import FaceCheck
-from .fit import fit_frame, head_for, load_encoder, method_for, start_point
+from .fit import fit_frame, frame_fields, head_for, load_encoder, method_for, start_point
 from .options import OptionError, parse_options, resolve_method
 from .params import ControlSpace
 
@@ -164,10 +164,8 @@ class Trainer:
         except RigfitError as e:
             raise FrameFailed(str(e)) from None
         res = fit_frame(method, check, target, space, render, opts.to_budget(), init, halt)
-        pose = space.to_pose(res.u, opts.expressiveness)
-        result = {"source": claim.source, "loss": res.loss, "confidence": res.confidence, "flags": res.flags,
-                  "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
-                  "shape_keys": dict(pose.shape_keys), "renders": res.renders, "stopped": res.stopped}
+        result = {"source": claim.source, **frame_fields(space, res, opts.expressiveness), "renders": res.renders,
+                  "stopped": res.stopped}
         return result, res.loss, target, res.image
 
     def step(self, stop: threading.Event) -> bool:

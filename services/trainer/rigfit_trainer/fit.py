@@ -131,6 +131,15 @@ def fit_frame(method, check: FaceCheck, target: np.ndarray, space: ControlSpace,
     return FrameFit(res.u, res.loss, renders, res.stopped, confidence, flags, img)
 
 
+def frame_fields(space: ControlSpace, fit: FrameFit, expressiveness: float) -> dict:
+    """The animation frame's fields of a fitted frame (CONTRACT.md): loss, confidence, flags, bones (absolute
+    channels), shape_keys."""
+    pose = space.to_pose(fit.u, expressiveness)
+    return {"loss": fit.loss, "confidence": fit.confidence, "flags": fit.flags,
+            "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
+            "shape_keys": dict(pose.shape_keys)}
+
+
 @dataclass
 class FrameReport:
     n: int
@@ -188,11 +197,8 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
             outcome.failed.append((source, f"{type(e).__name__}: {e}"))
             continue
         u_prev = result.u
-        pose = space.to_pose(result.u, options.expressiveness)
-        out["frames"].append({
-            "frame": start_frame + n, "source": source, "loss": result.loss, "confidence": result.confidence,
-            "flags": result.flags, "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
-            "shape_keys": dict(pose.shape_keys)})
+        out["frames"].append({"frame": start_frame + n, "source": source,
+                              **frame_fields(space, result, options.expressiveness)})
         report = FrameReport(n, source, result.loss, pixel_loss(prepare(target), prepare(neutral_img)),
                              result.renders, time.monotonic() - t0)
         if keep_previews:
