@@ -38,6 +38,8 @@ def test_options_are_checked():
         flow.Method(passes=0)
     with pytest.raises(ValueError, match="dis_preset"):
         flow.Method(dis_preset="slow")
+    with pytest.raises(ValueError, match="min_gain"):
+        flow.Method(min_gain=-0.1)
 
 
 def test_visibility_hides_the_point_behind():

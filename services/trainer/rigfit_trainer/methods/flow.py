@@ -35,7 +35,9 @@ Each pass:
    prior per control row (godette with its shape-key rows: no gain).
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
-   `min_step` ("converged").
+   `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
+   that fraction ("converged"). `min_gain` 0.01 trades accuracy for speed: 20-50% fewer renders on damaged
+   targets, ratio2d within +-0.05 on most dev sets but godette's shape-key presets 0.36 -> 0.52.
 
 `self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
 space (params.HeadRow: the job option head_motion, on by default) there is no S: the head bone's rotation and
@@ -74,6 +76,7 @@ DEFAULTS = {
     "vis_cell": 3,  # px: z-buffer cell size for vertex visibility
     "vis_depth": 0.02,  # face heights: depth tolerance behind the frontmost vertex of a cell neighbourhood
     "face_tol": 1e-4,  # face heights: a vertex that a free axis moves by more is a face vertex
+    "min_gain": 0.0,  # an accepted pass lowering the pixel loss by less than this fraction ends the fit
     "min_step": 1e-3,  # a solve moving no parameter by more than this ends the fit ("converged")
     "fd_step": 1e-4,  # finite-difference step in u
     "max_points": 1500,  # correspondences per solve at most (an even subsample of the valid ones)
@@ -266,7 +269,7 @@ class Method:
         for k in ("huber", "vis_cell", "vis_depth", "fd_step"):
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
-        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step"):
+        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -469,9 +472,13 @@ class Method:
                 (new, new_sim), pending = pending, None
             new_view, new_loss = view_of(new, new_sim)
             if new_loss < cur_loss:
+                gain = (cur_loss - new_loss) / max(cur_loss, 1e-12)
                 cur, cur_sim, cur_view, cur_loss = new, new_sim, new_view, new_loss
                 tracker.offer(cur, cur_loss, cur_view)
                 self.similarity = cur_sim
+                if gain < o["min_gain"]:
+                    tracker.report(pixel=cur_loss, last=new_loss, **getattr(self, "last", {}))
+                    return tracker.result("converged")
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o["min_step"] and \
