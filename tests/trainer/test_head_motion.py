@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-import json
 import logging
 import shutil
 
@@ -23,7 +22,6 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import run_python
 from rigfit_proto.registration import Registration
 from rigfit_proto.rig_model import RigModel, evaluate
 from rigfit_trainer.fit import head_for
@@ -34,6 +32,7 @@ from rigfit_trainer.params import (HEAD_LOCATION_FRACTION, HEAD_ROTATION_DEG, Co
                                    key_neutrals, quat_mul)
 from rigfit_trainer.rig_model import TorchRigModel
 from test_params import _frame, hybrid_registration
+from trainer_helpers import torch_vs_blender
 from test_rig_model_torch import reference
 
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
@@ -195,16 +194,8 @@ def test_torch_model_with_a_head_row_matches_blender(name, registered, tmp_path)
     reg = Registration.load(folder)
     space = ControlSpace(reg, head=head_row(reg, folder))
     u = np.random.default_rng(12).uniform(0, 1, (3, *space.shape))
-    poses = [space.to_pose(x).model_dump(exclude_none=True) for x in u]
-    assert all(reg.head_bone in p["bones"] for p in poses)
-    (tmp_path / "poses.json").write_text(json.dumps(poses))
-    out = tmp_path / "v.npz"
-    run_python(["-m", "rigfit_renderer.metric", folder, tmp_path / "poses.json", out, "--all"], timeout=300)
-    with np.load(out) as z:
-        blender = z["all_vertices"]
-    with torch.no_grad():
-        got = TorchRigModel(RigModel.load(folder), space)(torch.as_tensor(u)).numpy()
-    err = np.linalg.norm(got - blender, axis=-1).max()
+    assert all(reg.head_bone in space.to_pose(x).bones for x in u)
+    err = torch_vs_blender(folder, space, u, tmp_path)
     assert err < 1e-6, f"{name}: torch rig model with a head row differs from Blender by {err:.3g} m"
 
 

@@ -4,17 +4,16 @@ shape-key rows of u (godette) drive the model's keys as an explicit shape_keys a
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import run_python
 from rigfit_proto.registration import Registration
 from rigfit_proto.rig_model import RigModel, evaluate
 from rigfit_trainer.params import ControlSpace, key_neutrals
 from rigfit_trainer.rig_model import TorchRigModel
+from trainer_helpers import torch_vs_blender
 
 
 def _quat_matrix(q):
@@ -130,15 +129,7 @@ def test_matches_blender(name, registered, tmp_path):
     """Poses through ControlSpace.to_pose, evaluated by Blender (metric CLI) and by the torch model."""
     folder = registered(name)
     reg = Registration.load(folder)
-    model, space = RigModel.load(folder), ControlSpace(reg)
+    space = ControlSpace(reg)
     u = np.random.default_rng(11).uniform(0, 1, (3, *space.shape))
-    poses = [space.to_pose(x).model_dump(exclude_none=True) for x in u]
-    (tmp_path / "poses.json").write_text(json.dumps(poses))
-    out = tmp_path / "v.npz"
-    run_python(["-m", "rigfit_renderer.metric", folder, tmp_path / "poses.json", out, "--all"], timeout=300)
-    with np.load(out) as z:
-        blender = z["all_vertices"]
-    with torch.no_grad():
-        got = TorchRigModel(model, space)(torch.as_tensor(u)).numpy()
-    err = np.linalg.norm(got - blender, axis=-1).max()
+    err = torch_vs_blender(folder, space, u, tmp_path)
     assert err < 1e-6, f"{name}: torch rig model differs from Blender by {err:.3g} m"

@@ -20,6 +20,27 @@ def jaw_open_gt(reg: Registration, space: ControlSpace, frac: float = 0.8) -> np
     return gt
 
 
+def torch_vs_blender(folder: Path, space: ControlSpace, u: np.ndarray, tmp: Path) -> float:
+    """Largest distance (m) between the torch rig model's vertices and Blender's evaluated mesh (the metric
+    CLI, --all) over the poses u (B, C, 6) of `space`."""
+    import json
+
+    import torch
+
+    from conftest import run_python
+    from rigfit_proto.rig_model import RigModel
+    from rigfit_trainer.rig_model import TorchRigModel
+
+    poses = [space.to_pose(x).model_dump(exclude_none=True) for x in u]
+    (tmp / "poses.json").write_text(json.dumps(poses))
+    run_python(["-m", "rigfit_renderer.metric", folder, tmp / "poses.json", tmp / "v.npz", "--all"], timeout=300)
+    with np.load(tmp / "v.npz") as z:
+        blender = z["all_vertices"]
+    with torch.no_grad():
+        got = TorchRigModel(RigModel.load(folder), space)(torch.as_tensor(u)).numpy()
+    return float(np.linalg.norm(got - blender, axis=-1).max())
+
+
 @contextlib.contextmanager
 def jaw_open_scene(folder: Path):
     """(registration, space, render, gt) of a registration folder with the jaw-open ground truth, rendering

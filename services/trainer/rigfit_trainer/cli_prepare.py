@@ -16,11 +16,10 @@ import time
 from pathlib import Path
 
 from rigfit_proto.errors import RigfitError
-from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import FILENAME, Registration
 
 from .cli_fit import open_pool
-from .fit import head_for
+from .fit import head_for, pool_render
 from .options import parse_options
 from .params import ControlSpace
 
@@ -41,15 +40,7 @@ def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, wor
     t0 = time.monotonic()
     with contextlib.ExitStack() as stack:
         pool = open_pool(stack, workers=workers, broker=broker, curve_dir=curve_dir)
-        rig = pool.add_rig(folder)
-        n = max(workers, 1)
-
-        def render(us):  # a list spread over the workers, in batches of <= MAX_POSES
-            poses = space.to_poses(us)
-            step = min(MAX_POSES, max(1, -(-len(poses) // n)))
-            return [img for b in pool.render_batches(rig, [poses[i:i + step] for i in range(0, len(poses), step)])
-                    for img in b]
-
+        render = pool_render(pool, pool.add_rig(folder), space, spread=workers)  # long lists over all workers
         enc = prepare(folder, space, render, renders=renders, seconds=seconds, seed=seed)
     print(json.dumps({"start_encoder": str(folder / "start_encoder.pt"), "seconds": round(time.monotonic() - t0, 1),
                       **{k: v for k, v in enc.meta.items() if isinstance(v, (int, float, str))}}, indent=1))

@@ -33,11 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from rigfit_proto.errors import RigfitError
-from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
 
 from .confidence import FaceCheck
-from .fit import fit_frame, frame_fields, head_for, load_encoder, method_for, start_point
+from .fit import fit_frame, frame_fields, head_for, load_encoder, method_for, pool_render, start_point
 from .options import OptionError, parse_options, resolve_method
 from .params import ControlSpace
 
@@ -143,11 +142,7 @@ class Trainer:
             raise FrameFailed(f"frame is {target.shape[1]}x{target.shape[0]}, the rig renders "
                               f"{rig.reg.camera.resolution[0]}x{rig.reg.camera.resolution[1]}")
 
-        def render(us: list[np.ndarray]) -> list[np.ndarray]:
-            poses = space.to_poses(us)
-            chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
-            return [img for batch in self.pool.render_batches(rig.handle, chunks) for img in batch]
-
+        render = pool_render(self.pool, rig.handle, space)
         key = tuple(space.names)
         if key not in rig.neutral:
             img = render([space.neutral()])[0]

@@ -57,6 +57,18 @@ def head_for(reg: Registration, reg_dir: str | Path, options: JobOptions) -> Hea
     return head
 
 
+def pool_render(pool: RenderPool, rig, space: ControlSpace, spread: int = 1) -> Callable[[list], list]:
+    """The render function of the methods: a list of u -> their images through the pool's rig handle, in
+    batches of at most MAX_POSES, split into at least `spread` batches (one per worker, for long lists)."""
+    def render(us: list[np.ndarray]) -> list[np.ndarray]:
+        poses = space.to_poses(us)
+        step = min(MAX_POSES, max(1, -(-len(poses) // max(spread, 1))))
+        chunks = [poses[i:i + step] for i in range(0, len(poses), step)]
+        return [img for batch in pool.render_batches(rig, chunks) for img in batch]
+
+    return render
+
+
 def load_method(name: str, options: dict):
     """The Method class of rigfit_trainer.methods.<name>, built with its options (ValueError if unknown)."""
     module = importlib.import_module(f"rigfit_trainer.methods.{name}")
@@ -167,11 +179,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
     space = ControlSpace(reg, options.bones, head=head_for(reg, reg_dir, options))
     rig = pool.add_rig(reg_dir)
 
-    def render(us: list[np.ndarray]) -> list[np.ndarray]:
-        poses = space.to_poses(us)
-        chunks = [poses[i:i + MAX_POSES] for i in range(0, len(poses), MAX_POSES)]
-        return [img for batch in pool.render_batches(rig, chunks) for img in batch]
-
+    render = pool_render(pool, rig, space)
     name = resolve_method(options.method, reg)
     method = method_for(name, options.method_options, reg, reg_dir)
     (neutral_img,) = render([space.neutral()])
