@@ -89,6 +89,16 @@ class Camera(_Open):
     resolution: tuple[int, int]
 
 
+class SkinPattern(_Open):
+    """The faint colour pattern registration bakes into an untextured rig (color_type "VERTEX") so that
+    optical flow sees its skin move; the formula is in rigfit_renderer/skin_pattern.py."""
+
+    attribute: str
+    amplitude: float
+    wavelength: float  # face heights
+    seed: int
+
+
 class RenderSettings(_Open):
     engine: str = "BLENDER_WORKBENCH"
     light: str
@@ -98,6 +108,7 @@ class RenderSettings(_Open):
     view_transform: str = "Standard"
     cavity: bool = False
     specular: bool = True
+    skin_pattern: SkinPattern | None = None  # untextured rigs: the pattern baked into scene.blend
 
 
 class ImpactNode(_Open):

@@ -1,7 +1,8 @@
 """Rig registration: rig file -> registration folder (registration.json, neutral.png, impact maps).
 
 Steps: import (scripts off) -> head bone -> candidate bones below it -> probe the evaluated mesh for
-controls -> facing -> face camera -> render settings -> save `scene.blend` -> reopen it through the
+controls -> facing -> face camera -> render settings (a baked skin pattern for untextured rigs,
+skin_pattern.py) -> save `scene.blend` -> reopen it through the
 render engine (the one image path) -> neutral.png and impact maps -> registration.json.
 Contract: the folder is self-contained: a render worker needs nothing else.
 """
@@ -22,9 +23,10 @@ import numpy as np
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import (
     Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, RigModelCheck, SearchSpace, ShapeKey,
+    SkinPattern,
 )
 
-from . import geometry, naming, search_space
+from . import geometry, naming, search_space, skin_pattern
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
 from .impact import impact_filename, render_vertex_maps
@@ -241,6 +243,10 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
 
         settings = _render_settings(meshes)
         _hide_helpers(arm, meshes)
+        if settings.color_type == "MATERIAL":  # no image texture: a baked skin pattern flow can follow
+            shown = [o.name for o in bpy.data.objects if o.type == "MESH" and not o.hide_render]
+            settings.skin_pattern = SkinPattern(**skin_pattern.apply(shown, face_height))
+            settings.color_type = "VERTEX"
         reg = Registration(
             rig=RigInfo(file=Path(rig_path).name, sha256=rig.sha256, armature=arm.name),
             head_bone=head, forward_axis=forward, facial_controls=facial, excluded_bones=excluded,

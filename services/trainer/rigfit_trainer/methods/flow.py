@@ -23,7 +23,7 @@ Each pass:
    by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
    residual r is measured as sqrt(r^T M r), M = T / (tr T + `aperture` * median tr T), T the view's
    structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
-3. stabilise (`similarity` 1, no head row): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
+3. stabilise (`similarity` 1; with a head row see below): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
    jointly with the controls lets expressions leak into it; rigid vertices cannot smile. Rigs with fewer
    than 20 usable rigid points solve S jointly instead (weak prior).
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
@@ -40,11 +40,18 @@ Each pass:
    targets, ratio2d within +-0.05 on most dev sets but godette's shape-key presets 0.36 -> 0.52.
 
 `self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
-space (params.HeadRow: the job option head_motion, on by default) there is no S: the head bone's rotation and
-location are parameters like the others, and the rigid vertices (no facial control moves them, the head
-does) join the face vertices in the solve, where their flow constrains the head; face, rigid vertices and
-face height are found from the facial controls alone. Shape-key rows of the space (params.py) are parameters like any other: the rig model moves the vertices
-by their deltas. Setup per (reg_dir, controls) is cached in the process (rig model, face and rigid vertices).
+space (params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are
+parameters like the others, and the rigid vertices (no facial control moves them, the head does) join the
+face vertices in the solve, where their flow constrains the head; face, rigid vertices and face height are
+found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
+or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
+shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
+(30x the prior of the no-head joint case, so the head moves first). Without it a 2 px shift of the frame
+went into the jaw (the neck does not follow a head translation): the sample rig's damaged neutral frame
+drifted 0.59 px, 0.28 px with it; head-motion dev targets, degraded: kaiju 0.52 / 0.13 -> 0.36 / 0.08
+(random / hand), sample hand 0.29 -> 0.20, clean within the noise. Shape-key rows of the space (params.py)
+are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
+controls) is cached in the process (rig model, face, rigid and static vertices).
 
 Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
 ratio2d 0.06 on the sample rig; with DIS flow 0.6); point z-buffer visibility (sparse meshes can leak hidden
@@ -84,6 +91,7 @@ DEFAULTS = {
     "tensor_sigma": 2.0,  # px: structure tensor window
     "stab_min_px": 0.5,  # px: a stabilisation that moves the face by less is noise (kept as it was)
     "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
+    "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> _Setup
@@ -122,6 +130,19 @@ class _Setup:
                 w = self.full(torch.as_tensor(np.stack(us))).numpy()
                 moved = np.maximum(moved, np.linalg.norm(w - rest, axis=2).max(0))
         # face height: the vertical extent of the moving vertices (fallback: of the whole mesh)
+        # what the head row moves too (with one): vertices neither moves are the body, the camera's anchor
+        moved_all = moved.copy()
+        if head is not None:
+            with torch.no_grad():
+                us = []
+                for k in np.flatnonzero(space.free[head]):
+                    for end in (0.0, 1.0):
+                        u = space.neutral()
+                        u[head, k] = end
+                        us.append(u)
+                if us:
+                    w = self.full(torch.as_tensor(np.stack(us))).numpy()
+                    moved_all = np.maximum(moved_all, np.linalg.norm(w - rest, axis=2).max(0))
         rough = moved > 1e-6 * float(ext.max())
         pts = rest[rough] if rough.sum() > 3 else rest
         self.face_height = float(max(np.ptp(pts[:, 2]), np.ptp(pts, axis=0).max(), 1e-9))
@@ -129,6 +150,9 @@ class _Setup:
         self.space = space
         # the head's rigid vertices (no control moves them): what the similarity (stabilisation) is measured on
         self.rigid = np.flatnonzero(moved <= 1e-6 * float(ext.max()))
+        # with a head row: the vertices the head does not move either (neck, shoulders): a 2D shift of them is
+        # the deepfake's camera / crop, not the head
+        self.static = np.flatnonzero(moved_all <= 1e-6 * float(ext.max()))
         # the similarity's centre and scale: the neutral face's pixel centroid and extent
         face_px = self.full.project(torch.as_tensor(rest[rough] if rough.sum() > 3 else rest)[None]).numpy()[0]
         self.centre = face_px.mean(axis=0)
@@ -269,7 +293,7 @@ class Method:
         for k in ("huber", "vis_cell", "vis_depth", "fd_step"):
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
-        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain"):
+        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "head_sim_prior"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -327,9 +351,11 @@ class Method:
         rows = s.solve_rows(o["face_tol"])
         idx, goal, mats = points(rows)
         rigid = None
-        if o["similarity"] > 0 and len(s.rigid) and not s.has_head:
-            r_idx, r_goal, r_mats = points(s.rigid)
-            rigid = (q_all[s.rigid][r_idx], r_goal, r_mats)
+        anchor = s.static if s.has_head else s.rigid
+        if o["similarity"] > 0 and len(anchor):
+            r_idx, r_goal, r_mats = points(anchor)
+            if len(r_idx) >= 20:  # fewer: too few to measure the stabilisation on
+                rigid = (q_all[anchor][r_idx], r_goal, r_mats)
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
                      "rigid": 0 if rigid is None else len(rigid[0])}
         return (idx, goal, mats), rigid
@@ -369,8 +395,9 @@ class Method:
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
         d, n = len(x), max(len(idx), 1)
         lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
-        sim_on = o["similarity"] > 0 and not fixed_sim and not s.has_head  # a head row: the head moves instead
-        lam_sim = np.array([1e-4, 1e-4, 1e-4 * s.scale_px ** 2, 1e-4 * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
+        sim_on = o["similarity"] > 0 and not fixed_sim
+        ls = float(o["head_sim_prior"]) if s.has_head else 1e-4  # with a head row: the head moves first
+        lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         sim_ref = np.zeros(4) if sim_on else sim.astype(np.float64)  # fixed: held where it is
         reg = np.concatenate([np.full(d, lam), lam_sim])
         # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
