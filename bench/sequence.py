@@ -171,7 +171,8 @@ def main(argv=None) -> int:
         if local is not None:
             local.stop()
     print(f"fit_frames, job options {json.dumps({'head_motion': bool(args.head_motion), **json.loads(args.options)})}; "
-          f"{args.frames} frames, keyframes {args.segment} frames apart, seed {args.seed}; ratios: 0 perfect, 1 = neutral")
+          f"{args.frames} frames, keyframes {args.segment} frames apart, seed {args.seed}; "
+          "ratios: 0 perfect, 1 = neutral")
     print(table(rows))
     return 0
 

@@ -38,7 +38,8 @@ for ob in bpy.data.objects:
         base = np.array(slot.material.diffuse_color[:3]) if slot and slot.material else np.full(3, 0.8)
         for li in poly.loop_indices:
             p = np.array(ob.matrix_world @ me.vertices[me.loops[li].vertex_index].co)
-            n = np.clip(sum(np.sin(2 * np.pi / lengths[k] * dirs[k] @ p + phases[k]) for k in range(24)) / np.sqrt(12), -2, 2)
+            waves = sum(np.sin(2 * np.pi / lengths[k] * dirs[k] @ p + phases[k]) for k in range(24))
+            n = np.clip(waves / np.sqrt(12), -2, 2)
             want.append([*(base * np.clip(1 + sp.amplitude * n, 0, 3)), 1.0])
             spread.append(n)
     worst = max(worst, float(np.abs(got - np.array(want)).max()))

@@ -1,10 +1,12 @@
 """A faint skin pattern for untextured rigs: motion that optical flow can see (issue 6, item 3).
 
 An untextured rig renders as flat material colours under studio light: its skin has no detail for dense
-flow to follow (measured on the sample rig: DIS flow's endpoint error at moving face vertices is 70% of the
-motion; with this pattern 55%, and the default fit's ratio2d 0.62 -> 0.43 on clean targets, 0.65 -> 0.41
-on degraded ones). Registration therefore bakes a colour attribute into `scene.blend` for rigs without image
-textures, and records it in registration.json `render`:
+flow to follow. Measured on the sample rig (12 dev targets: 6 random poses, 6 hand expressions; flow's
+defaults, no head motion): DIS flow's endpoint error at the moving face vertices falls from 70% to 56% of
+their motion, and the fit's ratio2d from 0.62 / 0.56 to 0.43 / 0.51 (random / hand) on clean targets,
+0.65 / 1.01 to 0.46 / 0.75 on degraded and 0.65 / 1.08 to 0.45 / 0.86 on warped ones. Registration
+therefore bakes a colour attribute into `scene.blend` for rigs without image textures, and records it in
+registration.json `render`:
 
     "color_type": "VERTEX",
     "skin_pattern": {"attribute": "rigfit_skin", "amplitude": 0.25, "wavelength": 0.1, "seed": 0}
@@ -18,9 +20,10 @@ corner's vertex rest position in world space (the mesh's basis coordinates throu
 
     n(p) = clip(sum_k sin(<k_k, p> + phase_k) / sqrt(12), -2, 2),   k = 1..24
 
-a sum of 24 plane waves whose directions, phases and wavelengths (wavelength * face height * U(0.7, 1.4)) are
-drawn by numpy.random.default_rng(seed) in this order: directions normal(size=(24, 3)) normalised, the
-wavelength factors uniform(0.7, 1.4, size=24), phases uniform(0, 2 pi, size=24) (`pattern_values`).
+a sum of 24 plane waves whose directions, phases and wavelengths (wavelength * registration.json
+`face_height` * U(0.7, 1.4)) are drawn by numpy.random.default_rng(seed) in this order: directions
+normal(size=(24, 3)) normalised, the wavelength factors uniform(0.7, 1.4, size=24), phases
+uniform(0, 2 pi, size=24) (`pattern_values`).
 The pattern is smooth at the scale of a few pixels: it survives the blur of a deepfake's damage.
 """
 

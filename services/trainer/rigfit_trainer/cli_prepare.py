@@ -19,9 +19,8 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.registration import FILENAME, Registration
 
 from .cli_fit import open_pool
-from .fit import head_for, pool_render
+from .fit import job_space, pool_render
 from .options import parse_options
-from .params import ControlSpace
 
 
 def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, workers: int = 2,
@@ -32,7 +31,7 @@ def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, wor
     if renders < 1 or seconds <= 0:
         raise RigfitError("--renders must be at least 1 and --seconds above 0")
     reg = Registration.load(folder)
-    space = ControlSpace(reg, head=head_for(reg, folder, parse_options(None)))  # the space a default fit uses
+    space = job_space(reg, folder, parse_options(None))  # the space a default fit uses
     if space.dim == 0:
         raise RigfitError("the registration has no free facial control or shape key to prepare for")
     from .start_encoder import prepare

@@ -36,9 +36,8 @@ from rigfit_proto.errors import RigfitError
 from rigfit_proto.registration import Registration
 
 from .confidence import FaceCheck
-from .fit import fit_frame, frame_fields, head_for, load_encoder, method_for, pool_render, start_point
+from .fit import fit_frame, frame_fields, head_for, job_space, load_encoder, method_for, pool_render, start_point
 from .options import OptionError, parse_options, resolve_method
-from .params import ControlSpace
 
 log = logging.getLogger("rigfit.trainer")
 
@@ -134,7 +133,7 @@ class Trainer:
         try:
             if opts.head_motion not in rig.heads:
                 rig.heads[opts.head_motion] = head_for(rig.reg, self.data / claim.reg_path, opts)
-            space = ControlSpace(rig.reg, opts.bones, head=rig.heads[opts.head_motion])
+            space = job_space(rig.reg, self.data / claim.reg_path, opts, head=rig.heads[opts.head_motion])
         except ValueError as e:
             raise FrameFailed(str(e)) from None
         target = _read_frame(self.data / claim.frame_path)

@@ -36,7 +36,7 @@ from .frames import FrameError
 from .imaging import pixel_loss, prepare
 from .methods.base import FitResult, Progress
 from .options import JobOptions, resolve_method
-from .params import ControlSpace, HeadRow, head_row
+from .params import ControlSpace, HeadRow, head_row, key_neutrals
 from .smoothing import smooth_frames
 
 
@@ -55,6 +55,15 @@ def head_for(reg: Registration, reg_dir: str | Path, options: JobOptions) -> Hea
     elif head.note:
         log.warning("head_motion: %s", head.note)
     return head
+
+
+def job_space(reg: Registration, reg_dir: str | Path, options: JobOptions, head: HeadRow | None | bool = True
+              ) -> ControlSpace:
+    """The control space a job fits: its `bones`, every registered shape key around the rig's own neutral value
+    (rig_model.npz `key_neutral`: a key the rig file leaves at 0.3 is 0.3 at neutral, not 0) and the head row
+    (`head_for`, or the given `head`: a cached head_for result)."""
+    row = head_for(reg, reg_dir, options) if head is True else head
+    return ControlSpace(reg, options.bones, key_neutral=key_neutrals(reg_dir), head=row or None)
 
 
 def pool_render(pool: RenderPool, rig, space: ControlSpace, spread: int = 1) -> Callable[[list], list]:
@@ -176,7 +185,7 @@ def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool:
                keep_previews: bool = False) -> FitOutcome:
     """Fit every frame; a frame that fails (unreadable, wrong size, refused by the pool) is named, not fatal."""
     reg = Registration.load(reg_dir)
-    space = ControlSpace(reg, options.bones, head=head_for(reg, reg_dir, options))
+    space = job_space(reg, reg_dir, options)
     rig = pool.add_rig(reg_dir)
 
     render = pool_render(pool, rig, space)

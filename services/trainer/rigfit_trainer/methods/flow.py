@@ -23,9 +23,9 @@ Each pass:
    by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
    residual r is measured as sqrt(r^T M r), M = T / (tr T + `aperture` * median tr T), T the view's
    structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
-3. stabilise (`similarity` 1; with a head row see below): S from the rigid vertices' flow alone (Huber IRLS, linear in S). Solving S
-   jointly with the controls lets expressions leak into it; rigid vertices cannot smile. Rigs with fewer
-   than 20 usable rigid points solve S jointly instead (weak prior).
+3. stabilise (`similarity` 1; with a head row see below): S from the rigid vertices' flow alone (Huber
+   IRLS, linear in S). Solving S jointly with the controls lets expressions leak into it; rigid vertices
+   cannot smile. With fewer than 20 usable rigid points S stays as it is.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
@@ -54,7 +54,11 @@ are parameters like any other: the rig model moves the vertices by their deltas.
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
 Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
-ratio2d 0.06 on the sample rig; with DIS flow 0.6); point z-buffer visibility (sparse meshes can leak hidden
+ratio2d 0.06 on the sample rig; with DIS flow 0.6, 0.43 with the skin pattern that registration now bakes
+into untextured rigs: rigfit_renderer/skin_pattern.py); DIS underestimates motion (the projection of its
+flow on the true motion at moving vertices: 0.75 of it on kaiju, 0.5-0.6 on the sample rig, whatever its
+blur, patch stride or variational settings), so each pass recovers about half of what is left and rigs
+like kaiju need all 8 passes; point z-buffer visibility (sparse meshes can leak hidden
 vertices through gaps between cells).
 """
 
@@ -354,7 +358,7 @@ class Method:
         anchor = s.static if s.has_head else s.rigid
         if o["similarity"] > 0 and len(anchor):
             r_idx, r_goal, r_mats = points(anchor)
-            if len(r_idx) >= 20:  # fewer: too few to measure the stabilisation on
+            if len(r_idx) >= 20 or not s.has_head:  # no head row: fewer than 20 hold S (_stabilise)
                 rigid = (q_all[anchor][r_idx], r_goal, r_mats)
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
                      "rigid": 0 if rigid is None else len(rigid[0])}
