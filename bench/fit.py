@@ -4,6 +4,7 @@
     .venv/bin/python bench/fit.py [--quick] [--rigs sample,kaiju,godette] [--methods neutral,oracle,approximator,...]
         [--kinds clean,degraded,warped] [--random N] [--seed S] [--budget-renders N] [--budget-seconds S]
         [--out var/bench/fit.jsonl] [--work var/bench] [--save-targets DIR] [--start neutral|encoder]
+        [--method-options JSON]
 
 Per rig: `rigfit register` (cached under WORK/reg), ground truths from bench/targets.py (N seeded random poses
 in the search space, hand-made expressions, VRM shape-key presets), their targets of each kind rendered through
@@ -184,7 +185,8 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
     if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
         init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
         extra = 1
-    res = method_for(method, {}, run.reg, run.reg_dir).fit(target, run.space, render, budget, init=init)
+    res = method_for(method, dict(run.args.method_options), run.reg, run.reg_dir).fit(target, run.space, render,
+                                                                                      budget, init=init)
     return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
             "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations),
             "start": "encoder" if run.encoder is not None else "neutral"}
@@ -247,6 +249,8 @@ def parse_args(argv):
                     help="every GT also moves the head (seeded, 30%% of the head row's range); methods fit the head row")
     ap.add_argument("--start", choices=("neutral", "encoder"), default="neutral",
                     help="where fits start: neutral, or the rig's start encoder (rigfit prepare; trained if absent)")
+    ap.add_argument("--method-options", type=json.loads, default={},
+                    help="JSON options for the methods (e.g. {\"passes\": 3}); use a separate --out")
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/fit.jsonl")
     ap.add_argument("--work", type=Path, default=REPO / "var/bench", help="registrations and vertex caches")
     ap.add_argument("--save-targets", type=Path, default=None, help="write every target frame as PNG here")
@@ -270,7 +274,8 @@ def main(argv=None) -> int:
     methods = [m for m in args.methods if classes[m] is not None]
     budget_note = (f"budget per frame: {{\"renders\": {args.budget.renders}, \"seconds\": {args.budget.seconds:g}}} "
                    f"whichever comes first; seed {args.seed}; {args.workers} render workers; "
-                   "ratios: 0 perfect, 1 = neutral")
+                   "ratios: 0 perfect, 1 = neutral"
+                   + (f"; method options {json.dumps(args.method_options)}" if args.method_options else ""))
     local, client, planned, failed = None, None, [], 0
 
     def pool():

@@ -36,8 +36,12 @@ Each pass:
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
-   that fraction ("converged"). `min_gain` 0.01 trades accuracy for speed: 20-50% fewer renders on damaged
-   targets, ratio2d within +-0.05 on most dev sets but godette's shape-key presets 0.36 -> 0.52.
+   that fraction ("converged"). `min_gain` trades accuracy for speed; measured at 0.02 (bench/fit.py
+   --method-options, bench/sequence.py --options, session note of 2026-12-15): independent frames without
+   head motion 0.52 -> 0.33 s/frame, ratio2d within +-0.03 but godette's shape-key presets 0.36 -> 0.52;
+   with head motion no faster (cold starts keep gaining), kaiju clean 0.22 -> 0.28; a video (warm starts)
+   0.56 -> 0.42 s/frame with every rig and kind within +-0.01. `passes` 3 on a video: 0.30 s/frame, kaiju
+   clean 0.026 -> 0.051, the rest within +-0.03.
 
 `self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
 space (params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are
