@@ -93,6 +93,27 @@ def load_method(name: str):
     return cls
 
 
+class LazyPool:
+    """`pool()` -> the client of ONE embedded LocalPool(workers), started at the first call; close() stops it."""
+
+    def __init__(self, workers: int):
+        self.workers, self.local, self.client = workers, None, None
+
+    def __call__(self):
+        if self.client is None:
+            from rigfit_trainer.local_pool import LocalPool
+            self.local = LocalPool(workers=self.workers).start()
+            self.client = self.local.client(timeout_s=120)
+        return self.client
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.local is not None:
+            self.local.stop()
+        self.local = self.client = None
+
+
 class RigRun:
     """One rig's registration, control space, ground truths, neutral frame and lazily rendered clean targets."""
 
@@ -276,16 +297,8 @@ def main(argv=None) -> int:
                    f"whichever comes first; seed {args.seed}; {args.workers} render workers; "
                    "ratios: 0 perfect, 1 = neutral"
                    + (f"; method options {json.dumps(args.method_options)}" if args.method_options else ""))
-    local, client, planned, failed = None, None, [], 0
-
-    def pool():
-        nonlocal local, client
-        if client is None:
-            from rigfit_trainer.local_pool import LocalPool
-            local = LocalPool(workers=args.workers).start()
-            client = local.client(timeout_s=120)
-        return client
-
+    planned, failed = [], 0
+    pool = LazyPool(args.workers)
     try:
         for rig in args.rigs:
             run = RigRun(rig, args, pool)
@@ -315,10 +328,7 @@ def main(argv=None) -> int:
                             last = time.monotonic()
                 flush(run, pending, args.out, rows)
     finally:
-        if client is not None:
-            client.close()
-        if local is not None:
-            local.stop()
+        pool.close()
     print(table([rows[k] for k in planned if k in rows], budget_note))
     return 1 if failed else 0
 

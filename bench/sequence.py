@@ -152,24 +152,12 @@ def main(argv=None) -> int:
     # what bench_fit.RigRun reads from its arguments
     args.quick, args.start, args.save_targets = False, "neutral", None
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    local, client, rows = None, None, []
-
-    def pool():
-        nonlocal local, client
-        if client is None:
-            from rigfit_trainer.local_pool import LocalPool
-            local = LocalPool(workers=args.workers).start()
-            client = local.client(timeout_s=120)
-        return client
-
+    rows, pool = [], bench_fit.LazyPool(args.workers)
     try:
         for rig in args.rigs:
             run_rig(rig, args, pool, rows)
     finally:
-        if client is not None:
-            client.close()
-        if local is not None:
-            local.stop()
+        pool.close()
     print(f"fit_frames, job options {json.dumps({'head_motion': bool(args.head_motion), **json.loads(args.options)})}; "
           f"{args.frames} frames, keyframes {args.segment} frames apart, seed {args.seed}; "
           "ratios: 0 perfect, 1 = neutral")
