@@ -40,8 +40,9 @@ Each pass:
    --method-options, bench/sequence.py --options, session note of 2026-12-15): independent frames without
    head motion 0.52 -> 0.33 s/frame, ratio2d within +-0.03 but godette's shape-key presets 0.36 -> 0.52;
    with head motion no faster (cold starts keep gaining), kaiju clean 0.22 -> 0.28; a video (warm starts)
-   0.56 -> 0.42 s/frame with every rig and kind within +-0.01. `passes` 3 on a video: 0.30 s/frame, kaiju
-   clean 0.026 -> 0.051, the rest within +-0.03.
+   0.56 -> 0.42 s/frame with every rig and kind within +-0.01: hence `warm_min_gain` 0.02, the min_gain of
+   a fit that starts away from neutral (a video's warm start, the start encoder's prediction). `passes` 3 on
+   a video: 0.30 s/frame, kaiju clean 0.026 -> 0.051, the rest within +-0.03.
 
 `self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
 space (params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are
@@ -92,6 +93,7 @@ DEFAULTS = {
     "vis_depth": 0.02,  # face heights: depth tolerance behind the frontmost vertex of a cell neighbourhood
     "face_tol": 1e-4,  # face heights: a vertex that a free axis moves by more is a face vertex
     "min_gain": 0.0,  # an accepted pass lowering the pixel loss by less than this fraction ends the fit
+    "warm_min_gain": 0.02,  # the same for a fit that starts away from neutral (previous frame, start encoder)
     "min_step": 1e-3,  # a solve moving no parameter by more than this ends the fit ("converged")
     "fd_step": 1e-4,  # finite-difference step in u
     "max_points": 1500,  # correspondences per solve at most (an even subsample of the valid ones)
@@ -301,7 +303,8 @@ class Method:
         for k in ("huber", "vis_cell", "vis_depth", "fd_step"):
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
-        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "head_sim_prior"):
+        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "warm_min_gain",
+                  "head_sim_prior"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -474,6 +477,8 @@ class Method:
         goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
+        warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
+        min_gain = max(float(o["min_gain"]), float(o["warm_min_gain"]) if warm else 0.0)
         sim0 = np.zeros(4)
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
@@ -511,7 +516,7 @@ class Method:
                 cur, cur_sim, cur_view, cur_loss = new, new_sim, new_view, new_loss
                 tracker.offer(cur, cur_loss, cur_view)
                 self.similarity = cur_sim
-                if gain < o["min_gain"]:
+                if gain < min_gain:
                     tracker.report(pixel=cur_loss, last=new_loss, **getattr(self, "last", {}))
                     return tracker.result("converged")
             else:  # worse: next try halfway back toward the best
