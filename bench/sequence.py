@@ -80,7 +80,7 @@ def run_rig(name: str, args, pool, rows: list[dict]) -> None:
     gt = targets.face_set(run.reg_dir, [Pose()] + poses, run.cache, all_vertices=True)
     imgs = run.render_poses([Pose()] + poses)
     neutral_img, clean = imgs[0], imgs[1:]
-    options = parse_options(json.dumps({"head_motion": bool(args.head_motion), **json.loads(args.options)}))
+    options = parse_options(json.dumps(args.job_options))
     for kind in args.kinds:
         frames = []
         for i in range(args.frames):
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
         ap.error(f"unknown rig or kind {bad!r}")
     if args.frames < 1 or args.segment < 1:
         ap.error("--frames and --segment must be >= 1")
-    json.loads(args.options)
+    args.job_options = {"head_motion": bool(args.head_motion), **json.loads(args.options)}  # what fit_frames gets
     # what bench_fit.RigRun reads from its arguments
     args.quick, args.start, args.save_targets = False, "neutral", None
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
             run_rig(rig, args, pool, rows)
     finally:
         pool.close()
-    print(f"fit_frames, job options {json.dumps({'head_motion': bool(args.head_motion), **json.loads(args.options)})}; "
+    print(f"fit_frames, job options {json.dumps(args.job_options)}; "
           f"{args.frames} frames, keyframes {args.segment} frames apart, seed {args.seed}; "
           "ratios: 0 perfect, 1 = neutral")
     print(table(rows))

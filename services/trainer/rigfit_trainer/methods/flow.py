@@ -71,13 +71,13 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
 from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods.approximator import check_options, require_positive_int, start_point
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from rigfit_trainer.methods.flow_setup import FlowSetup, apply_similarity, sample_field, setup_for, visible
 from rigfit_trainer.params import ControlSpace
 
 DEFAULTS = {
@@ -104,144 +104,6 @@ DEFAULTS = {
     "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
-_CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> _Setup
-
-
-class _Setup:
-    """Per rig model and control space: the torch rig model, face vertex rows, camera, background, face height."""
-
-    def __init__(self, reg_dir: Path, space: ControlSpace):
-        import torch
-
-        from rigfit_proto.registration import Registration
-        from rigfit_proto.rig_model import RigModel
-        from rigfit_trainer.rig_model import TorchRigModel
-
-        reg = Registration.load(reg_dir)
-        self.camera = reg.camera.model_dump()
-        self.background = np.asarray(reg.render.background, np.float64) * 255.0
-        model = RigModel.load(reg_dir)
-        self.full = TorchRigModel(model, space, camera=self.camera)
-        free = np.argwhere(space.free)
-        head = getattr(space, "head_row", None)
-        self.has_head = head is not None
-        free = free[free[:, 0] != head] if head is not None else free  # face / rigid: by the facial controls
-        with torch.no_grad():
-            rest = self.full(torch.as_tensor(space.neutral()[None])).numpy()[0]
-            ext = rest.max(0) - rest.min(0)
-            moved = np.zeros(len(rest))
-            for a in range(0, len(free), 16):  # each free axis to 0 and to 1, 32 poses a batch
-                us = []
-                for c, k in free[a:a + 16]:
-                    for end in (0.0, 1.0):
-                        u = space.neutral()
-                        u[c, k] = end
-                        us.append(u)
-                w = self.full(torch.as_tensor(np.stack(us))).numpy()
-                moved = np.maximum(moved, np.linalg.norm(w - rest, axis=2).max(0))
-        # face height: the vertical extent of the moving vertices (fallback: of the whole mesh)
-        # what the head row moves too (with one): vertices neither moves are the body, the camera's anchor
-        moved_all = moved.copy()
-        if head is not None:
-            with torch.no_grad():
-                us = []
-                for k in np.flatnonzero(space.free[head]):
-                    for end in (0.0, 1.0):
-                        u = space.neutral()
-                        u[head, k] = end
-                        us.append(u)
-                if us:
-                    w = self.full(torch.as_tensor(np.stack(us))).numpy()
-                    moved_all = np.maximum(moved_all, np.linalg.norm(w - rest, axis=2).max(0))
-        rough = moved > 1e-6 * float(ext.max())
-        pts = rest[rough] if rough.sum() > 3 else rest
-        self.face_height = float(max(np.ptp(pts[:, 2]), np.ptp(pts, axis=0).max(), 1e-9))
-        self._moved = moved
-        self.space = space
-        # the head's rigid vertices (no control moves them): what the similarity (stabilisation) is measured on
-        self.rigid = np.flatnonzero(moved <= 1e-6 * float(ext.max()))
-        # with a head row: the vertices the head does not move either (neck, shoulders): a 2D shift of them is
-        # the deepfake's camera / crop, not the head
-        self.static = np.flatnonzero(moved_all <= 1e-6 * float(ext.max()))
-        # the similarity's centre and scale: the neutral face's pixel centroid and extent
-        face_px = self.full.project(torch.as_tensor(rest[rough] if rough.sum() > 3 else rest)[None]).numpy()[0]
-        self.centre = face_px.mean(axis=0)
-        self.scale_px = float(max(np.ptp(face_px, axis=0).max(), 1.0))
-
-    def warp(self, img: np.ndarray, sim: np.ndarray) -> np.ndarray:
-        """The image moved by the similarity (apply_similarity), uncovered pixels in the background colour."""
-        import cv2
-
-        if not np.any(sim):
-            return img
-        a, b = 1.0 + sim[2], sim[3]
-        lin = np.array([[a, -b], [b, a]])
-        off = self.centre + sim[:2] - lin @ self.centre  # p' = lin p + off, pixel centres at +0.5
-        off_cv = lin @ np.array([0.5, 0.5]) + off - 0.5  # the same map in cv2's coordinates (centres at 0)
-        m = np.hstack([lin, off_cv[:, None]]).astype(np.float64)
-        h, w = img.shape[:2]
-        return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=tuple(float(v) for v in self.background))
-
-    def rows(self, tol: float) -> np.ndarray:
-        return np.flatnonzero(self._moved > tol * self.face_height)
-
-    def solve_rows(self, tol: float) -> np.ndarray:
-        """The rows the solve uses: the face rows, and with a head row in the space also the rigid ones (the
-        skull's flow is what constrains the head)."""
-        rows = self.face_rows(tol)
-        return np.union1d(rows, self.rigid) if self.has_head else rows
-
-    def face_rows(self, tol: float) -> np.ndarray:
-        """Rows of the vertices some control moves by more than tol face heights (ValueError if none)."""
-        rows = self.rows(tol)
-        if not len(rows):
-            raise ValueError("method flow: no control moves any vertex (no face vertices)")
-        return rows
-
-    def pixels(self, us: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """u (B, C, 6) -> pixels (B, n, 2) of the vertex rows `rows` (shape-key rows of u included; no gradient)."""
-        import torch
-
-        with torch.no_grad():
-            return self.full.project(self.full(torch.as_tensor(us, dtype=self.full.dtype), rows=rows)).numpy()
-
-    def depth(self, world: np.ndarray) -> np.ndarray:
-        """(N, 3) world -> (N,) distance in front of the camera (ORTHO and PERSP)."""
-        m = np.asarray(self.camera["matrix_world"], np.float64)
-        return -((world - m[:3, 3]) @ m[:3, :3])[:, 2]
-
-
-def setup_for(reg_dir, space: ControlSpace) -> _Setup:
-    """The cached _Setup of a registration folder, after checking it has an exact rig model (ValueError)."""
-    if reg_dir is None:
-        raise ValueError("method flow needs an exact rig model and the registration folder: pass the option "
-                         "reg_dir (or use approximator)")
-    from rigfit_proto.registration import Registration
-    from rigfit_proto.rig_model import FILENAME, RigModelError
-
-    folder = Path(reg_dir)
-    reg = Registration.load(folder)
-    npz = folder / FILENAME
-    rm = reg.rig_model
-    if rm is None or not rm.exact or not npz.is_file():
-        why = ("registration.json has no rig_model (register again)" if rm is None else
-               f"rig_model.exact is false ({rm.reason or 'max error ' + format(rm.max_error, '.2g') + ' m'})"
-               if not rm.exact else f"{npz} is missing (register again)")
-        raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
-                         f"rig_model.exact): {why}: use approximator")
-    key = (str(folder.resolve()), npz.stat().st_mtime_ns, tuple(space.names),
-           space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
-    if key not in _CACHE:
-        if len(_CACHE) > 4:
-            _CACHE.clear()
-        try:
-            _CACHE[key] = _Setup(folder, space)
-        except RigModelError as e:
-            raise ValueError(f"method flow needs an exact rig model: {e}: use approximator") from None
-    return _CACHE[key]
-
-
 def _normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
     """uint8 gray, blurred, mean / std normalised over the whole frame (invariant to a global gain and offset,
     the colour / brightness damage of a deepfake: background pixels shift with the face, so they count)."""
@@ -252,39 +114,6 @@ def _normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
         g = cv2.GaussianBlur(g, (0, 0), float(blur))
     m, s = float(g.mean()), float(g.std())
     return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
-
-
-def apply_similarity(sim: np.ndarray, pts: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) moved by the 2D similarity sim = (tx, ty, a, b): c + t + [[1+a, -b], [b, 1+a]] (p - c)."""
-    rel = pts - centre
-    a, b = 1.0 + sim[2], sim[3]
-    return centre + sim[:2] + np.stack([a * rel[:, 0] - b * rel[:, 1], b * rel[:, 0] + a * rel[:, 1]], 1)
-
-
-def _sample(field: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Bilinear samples (N, 2) of an (H, W, 2) field at pixel positions px (N, 2) (x, y; pixel centres at +0.5)."""
-    import cv2
-
-    mx = (px[:, 0] - 0.5).astype(np.float32).reshape(-1, 1)
-    my = (px[:, 1] - 0.5).astype(np.float32).reshape(-1, 1)
-    out = cv2.remap(field, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(len(px), field.shape[2] if field.ndim == 3 else 1)
-
-
-def visible(px: np.ndarray, depth: np.ndarray, shape: tuple[int, int], cell: float, tol: float) -> np.ndarray:
-    """(N,) bool: the point is inside the image and within `tol` of the frontmost depth in its 3x3 cell block."""
-    h, w = shape
-    gx, gy = int(np.ceil(w / cell)) + 2, int(np.ceil(h / cell)) + 2
-    cx = np.floor(px[:, 0] / cell).astype(np.int64) + 1
-    cy = np.floor(px[:, 1] / cell).astype(np.int64) + 1
-    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h) & (depth > 0)
-    zb = np.full((gy, gx), np.inf)
-    np.minimum.at(zb, (cy[inside], cx[inside]), depth[inside])
-    pad = np.pad(zb, 1, constant_values=np.inf)
-    front = np.min([pad[1 + dy:1 + dy + gy, 1 + dx:1 + dx + gx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0)
-    ok = np.zeros(len(px), bool)
-    ok[inside] = depth[inside] <= front[cy[inside], cx[inside]] + tol
-    return ok
 
 
 class Method:
@@ -311,7 +140,7 @@ class Method:
             raise ValueError(f"fb_tol must be >= 0 or None, got {o['fb_tol']!r}")
 
     # -- one flow + solve -------------------------------------------------------------------------------
-    def _correspondences(self, s: _Setup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
+    def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
         """Flow from the current view (the render at u moved by the similarity `sim`) to the target, sampled at
         visible vertices -> (face: indices into the face rows of those with a consistent flow, their flow
         goals (n, 2) in the target, aperture weights M (n, 2, 2); rigid: the same for the head's vertices no
@@ -340,12 +169,12 @@ class Method:
 
         def points(rows: np.ndarray):  # (indices into rows, goals, M) of the usable points among rows
             p = px_all[rows]
-            f = _sample(fwd, p)
+            f = sample_field(fwd, p)
             ok = vis_all[rows] & np.isfinite(f).all(axis=1)
             if bwd is not None:
-                err = np.linalg.norm(f + _sample(bwd, p + f), axis=1)
+                err = np.linalg.norm(f + sample_field(bwd, p + f), axis=1)
                 ok &= err <= o["fb_tol"] + 0.05 * np.linalg.norm(f, axis=1)
-            t = _sample(tensor, p)  # (N, 3): xx, xy, yy
+            t = sample_field(tensor, p)  # (N, 3): xx, xy, yy
             tens = np.stack([np.stack([t[:, 0], t[:, 1]], -1), np.stack([t[:, 1], t[:, 2]], -1)], -2)
             tr = t[:, 0] + t[:, 2]
             ok &= tr > 1e-12
@@ -371,7 +200,7 @@ class Method:
                      "rigid": 0 if rigid is None else len(rigid[0])}
         return (idx, goal, mats), rigid
 
-    def _stabilise(self, s: _Setup, sim: np.ndarray, rigid) -> np.ndarray:
+    def _stabilise(self, s: FlowSetup, sim: np.ndarray, rigid) -> np.ndarray:
         """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
         Huber IRLS; linear in (tx, ty, a, b)); `sim` unchanged when there are fewer than 20 of them."""
         if rigid is None or len(rigid[0]) < 20:
@@ -394,7 +223,7 @@ class Method:
         change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
         return x if change.max() >= float(self.options["stab_min_px"]) else sim
 
-    def _solve(self, s: _Setup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
+    def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity,
