@@ -11,7 +11,7 @@
 # Inside the compose network the broker binds all interfaces, so CURVE is required for the broker and for
 # everyone who talks to it (renderers, trainer, api). The gateway is published on 127.0.0.1:8000 unless
 # RIGFIT_API_PUBLISH says otherwise (for example 0.0.0.0:8000 behind a TLS proxy).
-# Settings are RIGFIT_<FLAG> environment variables (CONTRACT.md); others, like RIGFIT_MAX_UPLOAD_MB,
+# Settings are RIGFIT_<FLAG> environment variables (docs/contract.md); others, like RIGFIT_MAX_UPLOAD_MB,
 # RIGFIT_RETENTION_DAYS or RIGFIT_LEASE_S, can be added to the api and trainer environments.
 
 x-rigfit: &rigfit

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Fitting accuracy benchmark (not a test): known poses -> targets -> fits -> the CONTRACT.md quality metric.
+"""Fitting accuracy benchmark (not a test): known poses -> targets -> fits -> the docs/contract.md quality metric.
 
     .venv/bin/python bench/fit.py [--quick] [--rigs sample,kaiju,godette] [--methods neutral,oracle,approximator,...]
         [--kinds clean,degraded,warped] [--random N] [--seed S] [--budget-renders N] [--budget-seconds S]

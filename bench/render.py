@@ -39,8 +39,8 @@ from rigfit_proto.pose import Pose
 
 REPO = Path(__file__).resolve().parents[1]
 RIGS = {"sample": REPO / "var/sample/sample_rig.blend",
-        "kaiju": (REPO / "../shared/rigs/kaiju/kaiju-base.glb").resolve(),
-        "godette": (REPO / "../shared/rigs/godette/Godette_vrm_v4.vrm").resolve()}
+        "kaiju": REPO / "rigs/kaiju/kaiju-base.glb",
+        "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm"}
 RIGFIT = next((p for p in (Path(sys.executable).with_name("rigfit"), REPO / ".venv/bin/rigfit") if p.exists()),
               Path("rigfit"))
 RESOLUTION, WARMUP, BREAKDOWN_N, TARGET = 256, 3, 50, 50.0

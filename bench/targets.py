@@ -1,6 +1,6 @@
 """Target generators for the fitting bench (bench/fit.py): ground-truth poses and the frames made from them.
 
-Bench only: fitting code NEVER imports this module (CONTRACT.md, "Quality metric"). No bpy here: whatever
+Bench only: fitting code NEVER imports this module (docs/contract.md, "Quality metric"). No bpy here: whatever
 needs Blender runs in a subprocess (`rigfit register`, `python -m rigfit_renderer.metric`).
 
 Ground truth (`ground_truths`), each a `GT(name, set, pose, u)`:
@@ -40,8 +40,8 @@ from rigfit_renderer.metric import FaceSet, load_face_set, project
 
 REPO = Path(__file__).resolve().parents[1]
 RIGS = {"sample": REPO / "var/sample/sample_rig.blend",
-        "kaiju": (REPO / "../shared/rigs/kaiju/kaiju-base.glb").resolve(),
-        "godette": (REPO / "../shared/rigs/godette/Godette_vrm_v4.vrm").resolve()}
+        "kaiju": REPO / "rigs/kaiju/kaiju-base.glb",
+        "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm"}
 BIN = Path(sys.executable).parent
 MOVE_TOL = 1e-4  # face heights: a probed channel moves a vertex
 CACHE_VERSION = b"faces/2"  # part of every vertex-cache key: bump when the npz contents change

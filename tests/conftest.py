@@ -71,10 +71,13 @@ def canary_blend(tmp_path) -> tuple[Path, Path]:
     return out, marker
 
 
-SHARED_RIGS = REPO.parent / "shared" / "rigs"
+RIGS_DIR = REPO / "rigs"  # third-party rigs bundled with their licences (rigs/README.md)
 RIG_FILES = {
-    "kaiju": SHARED_RIGS / "kaiju" / "kaiju-base.glb",
-    "godette": SHARED_RIGS / "godette" / "Godette_vrm_v4.vrm",
+    "kaiju": RIGS_DIR / "kaiju" / "kaiju-base.glb",
+    "godette": RIGS_DIR / "godette" / "Godette_vrm_v4.vrm",
+    "rocketbox_f01": RIGS_DIR / "rocketbox_f01" / "Female_Adult_01_facial.fbx",
+    "sumerian_alien": RIGS_DIR / "sumerian_alien" / "alien.gltf",
+    "sumerian_cristine": RIGS_DIR / "sumerian_cristine" / "cristine.gltf",
 }
 
 

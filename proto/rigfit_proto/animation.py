@@ -1,4 +1,4 @@
-"""The animation document (CONTRACT.md, "Pose and animation JSON", format `rigfit.animation/1`).
+"""The animation document (docs/contract.md, "Pose and animation JSON", format `rigfit.animation/1`).
 
     {"format": "rigfit.animation/1", "rig_sha256": "...", "armature": "Armature", "fps": 24, "start_frame": 0,
      "frames": [{"frame": 0, "source": "clip.mp4#0", "loss": 0.0123, "confidence": 0.97, "flags": [],

@@ -1,4 +1,4 @@
-"""The public pose format (CONTRACT.md, "Pose and animation JSON"): one frame of absolute channels.
+"""The public pose format (docs/contract.md, "Pose and animation JSON"): one frame of absolute channels.
 
     {"bones": {"Chin": {"location": [x, y, z], "rotation_quaternion": [w, x, y, z], "scale": [x, y, z]}},
      "shape_keys": {"Face/A": 0.4}}

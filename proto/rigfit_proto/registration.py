@@ -1,4 +1,4 @@
-"""The `registration.json` document (format `rigfit.registration/1`, see shared/docs/CONTRACT.md).
+"""The `registration.json` document (format `rigfit.registration/1`, see docs/contract.md).
 
 Written by the renderer's registration, read by every service (and editable by users: search spaces,
 excluded bones). Unknown fields are kept, so newer writers stay readable by older readers.

@@ -14,11 +14,10 @@ import pytest
 from conftest import REPO, subprocess_env
 
 RIGFIT = Path(sys.executable).parent / "rigfit"
-KAIJU = REPO.parent / "shared" / "rigs" / "kaiju" / "kaiju-base.glb"
+KAIJU = REPO / "rigs" / "kaiju" / "kaiju-base.glb"
 TIMEOUT_S = 180
 PREFIX = "rigfit: error: "
 
-needs_kaiju = pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there")
 
 
 def rigfit(*args, cwd: Path | None = None, **env: str) -> subprocess.CompletedProcess:
@@ -116,8 +115,6 @@ def test_resolution_range_is_checked(tmp_path):
 @pytest.fixture(scope="module")
 def registrations(tmp_path_factory):
     """kaiju registered three ways, once: default, RIGFIT_HEAD_BONE=Nose, and that plus --head-bone Head."""
-    if not KAIJU.is_file():
-        pytest.skip(f"shared rig {KAIJU} is not there")
     root = tmp_path_factory.mktemp("cli_env")
     runs = {
         "default": ([], {}),
@@ -135,20 +132,17 @@ def registrations(tmp_path_factory):
     return out
 
 
-@needs_kaiju
 def test_default_head_bone(registrations):
     summary, reg = registrations["default"]
     assert summary["head_bone"] == reg["head_bone"] == "Head"
 
 
-@needs_kaiju
 def test_head_bone_from_environment(registrations):
     summary, reg = registrations["env"]
     assert summary["head_bone"] == reg["head_bone"] == "Nose"
     assert "Nose" not in [c["name"] for c in reg["facial_controls"]]
 
 
-@needs_kaiju
 def test_flag_wins_over_environment(registrations):
     summary, reg = registrations["flag_wins"]
     assert summary["head_bone"] == reg["head_bone"] == "Head"
@@ -156,7 +150,6 @@ def test_flag_wins_over_environment(registrations):
         [c["name"] for c in registrations["default"][1]["facial_controls"]]
 
 
-@needs_kaiju
 def test_unknown_head_bone_from_environment_is_named(tmp_path):
     proc = rigfit("register", KAIJU, "--out", tmp_path / "o", RIGFIT_HEAD_BONE="Nope")
     assert_clean_error(proc, "'Nope'")

@@ -273,7 +273,6 @@ class Local:
         return codes
 
 
-@pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there")
 @pytest.mark.timeout(600)
 def test_services_run_a_job_as_configured(compose, tmp_path, compose_database):
     import cv2

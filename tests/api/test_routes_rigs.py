@@ -1,6 +1,6 @@
 """/api/v1/rigs through FastAPI's TestClient: upload (a real `rigfit register` subprocess), dedupe, paging,
-images, isolation between keys, delete. The sample rig is registered once for the module; the kaiju rig
-from ../shared/rigs once when it is there."""
+images, isolation between keys, delete. The sample rig is registered once for the module; the bundled kaiju rig
+(rigs/kaiju) once."""
 
 from __future__ import annotations
 
@@ -179,7 +179,6 @@ def test_registration_options_are_passed_to_register(env):
     assert_error(upload(env["client"], env["keys"]["bob"], empty), 422, "rig_invalid", "empty")
 
 
-@pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there")
 def test_real_rig_and_paging(env):
     c = env["client"]
     resp = upload(c, env["keys"]["alice"], KAIJU, head_bone="Head")

@@ -33,8 +33,7 @@ START_S = 240
 JOB_S = 240
 LEASE_S = 5
 
-pytestmark = [pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there"),
-              pytest.mark.timeout(900)]
+pytestmark = pytest.mark.timeout(900)
 
 
 def _free_port() -> int:

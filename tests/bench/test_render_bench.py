@@ -10,10 +10,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 BENCH = REPO / "bench" / "render.py"
-KAIJU = REPO.parent / "shared" / "rigs" / "kaiju" / "kaiju-base.glb"
+KAIJU = REPO / "rigs" / "kaiju" / "kaiju-base.glb"
 
 
-@pytest.mark.skipif(not KAIJU.is_file(), reason=f"{KAIJU} is not here")
 def test_render_bench_prints_a_row_per_path(tmp_path):
     out = tmp_path / "results.jsonl"
     cmd = [sys.executable, str(BENCH), "--rigs", "kaiju", "--n", "5", "--batch", "2", "--out", str(out)]

@@ -18,11 +18,10 @@ import pytest
 from conftest import FIXTURES, REPO, run_python, subprocess_env  # noqa: F401
 
 RIGFIT = Path(sys.executable).parent / "rigfit"
-KAIJU = REPO.parent / "shared" / "rigs" / "kaiju" / "kaiju-base.glb"
+KAIJU = REPO / "rigs" / "kaiju" / "kaiju-base.glb"
 TIMEOUT_S = 180
 PREFIX = "rigfit: error: "
 
-needs_kaiju = pytest.mark.skipif(not KAIJU.is_file(), reason=f"shared rig {KAIJU} is not there")
 
 
 # -- helpers --------------------------------------------------------------------------------------
@@ -116,8 +115,6 @@ def controls_of(folder: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def kaiju_reg(tmp_path_factory) -> Path:
     """The kaiju rig registered once for this module (read-only)."""
-    if not KAIJU.is_file():
-        pytest.skip(f"shared rig {KAIJU} is not there")
     out = tmp_path_factory.mktemp("kaiju") / "reg"
     assert_ok(rigfit("register", KAIJU, "--out", out))
     assert (out / "registration.json").is_file() and (out / "scene.blend").is_file()

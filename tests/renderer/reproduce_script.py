@@ -3,7 +3,7 @@
 Usage: python reproduce_script.py RIG.glb REG_DIR OUT.png
 Imports the rig with Blender's own glTF importer (not rigfit's importer), hides meshes that are not
 skinned, and sets up a camera and Workbench exactly as registration.json's `camera` and `render`
-describe (CONTRACT.md conventions). Writes the render as PNG.
+describe (docs/contract.md conventions). Writes the render as PNG.
 """
 
 import json

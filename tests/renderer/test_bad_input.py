@@ -29,7 +29,7 @@ import pytest
 from conftest import FIXTURES, REPO, run_python, subprocess_env
 
 from cli_cases import (  # noqa: F401  (kaiju_reg is a fixture)
-    RIGFIT, KAIJU, TIMEOUT_S, PREFIX, needs_kaiju, _env, rigfit, assert_clean_error, assert_ok, snapshot, Case, minimal_png,
+    RIGFIT, KAIJU, TIMEOUT_S, PREFIX, _env, rigfit, assert_clean_error, assert_ok, snapshot, Case, minimal_png,
     controls_of, kaiju_reg, _zip,
 )
 
@@ -288,7 +288,6 @@ POSES = {
 }
 
 
-@needs_kaiju
 def test_good_pose_renders(kaiju_reg, tmp_path):
     pose = tmp_path / "ok.json"
     pose.write_text('{"bones": {"Chin": {"location": [0.001, 0, 0]}}}')
@@ -297,7 +296,6 @@ def test_good_pose_renders(kaiju_reg, tmp_path):
     assert png.is_file() and png.stat().st_size > 100
 
 
-@needs_kaiju
 @pytest.mark.parametrize("kind", list(POSES))
 def test_bad_pose(kind, kaiju_reg, tmp_path):
     text, needles = POSES[kind]
@@ -310,27 +308,23 @@ def test_bad_pose(kind, kaiju_reg, tmp_path):
     assert snapshot(kaiju_reg) == before, "render changed the registration folder"
 
 
-@needs_kaiju
 def test_missing_pose_file(kaiju_reg, tmp_path):
     assert_clean_error(rigfit("render", kaiju_reg, "--pose", tmp_path / "nope.json", "--out", tmp_path / "x.png"),
                        "nope.json")
 
 
 # -- register options that name things that are not there ----------------------------------------------
-@needs_kaiju
 def test_unknown_head_bone(tmp_path):
     case = Case(tmp_path)
     line = assert_clean_error(case.run("register", KAIJU, "--out", case.out, "--head-bone", "Nope"), "'Nope'")
     assert "bone" in line
 
 
-@needs_kaiju
 def test_unknown_armature_lists_the_armatures(tmp_path):
     case = Case(tmp_path)
     assert_clean_error(case.run("register", KAIJU, "--out", case.out, "--armature", "Nope"), "'Nope'", "Armature")
 
 
-@needs_kaiju
 def test_bad_regex(tmp_path):
     case = Case(tmp_path)
     assert_clean_error(case.run("register", KAIJU, "--out", case.out, "--include", "(unclosed"), "--include")

@@ -1,6 +1,6 @@
 """Animation export round trips with real bpy (subprocesses): JSON -> .fbx/.glb/.gltf/.bvh/.blend -> re-import.
 
-Rigs: "sample" (var/sample), "kaiju" (shared .glb) and "moved": the sample rig with its armature OBJECT rotated
+Rigs: "sample" (var/sample), "kaiju" (rigs/kaiju) and "moved": the sample rig with its armature OBJECT rotated
 90 deg about Z, moved and scaled 1.5, three bones (neck, head, lip.B) posed away from rest in its neutral and
 a shape key Skin/Puff whose neutral value is 0.25. Each gets a 5-frame animation (jaw/Chin rotations, a
 location, a bone left out of one frame, a location-only frame; "moved" also a shape key, clamped once).
@@ -43,7 +43,7 @@ if __name__ == "__main__":  # run as a bpy helper script (bottom of this file): 
 
 import pytest
 
-from conftest import RIG_FILES, run_python, subprocess_env
+from conftest import run_python, subprocess_env
 
 TOL = 1e-4
 FORMATS = ("fbx", "glb", "gltf", "bvh", "blend")
@@ -63,7 +63,7 @@ def _qaxis(axis: int, deg: float):
 
 
 def make_animation(rig: str, reg_dir: Path) -> dict:
-    """The test take: absolute channels = registered neutral * deltas (CONTRACT.md), as the trainer writes it."""
+    """The test take: absolute channels = registered neutral * deltas (docs/contract.md), as the trainer writes it."""
     reg = json.loads((reg_dir / "registration.json").read_text())
     neutral = {c["name"]: c["neutral"] for c in reg["facial_controls"]}
     (start, fps), h, frames = TIMINGS[rig], reg["face_height"], []
@@ -94,9 +94,7 @@ def export_cli(reg_dir, anim, out) -> subprocess.CompletedProcess:
 # -- fixtures (once per module) ---------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def regs(registered, sample_rig_blend, tmp_path_factory) -> dict[str, Path]:
-    out = {"sample": registered("sample")}
-    if RIG_FILES["kaiju"].is_file():
-        out["kaiju"] = registered("kaiju")
+    out = {"sample": registered("sample"), "kaiju": registered("kaiju")}
     folder = tmp_path_factory.mktemp("moved")
     run_python([__file__, "moved", sample_rig_blend, folder / "moved.blend"], timeout=300)
     proc = subprocess.run([str(Path(sys.executable).parent / "rigfit"), "register", str(folder / "moved.blend"),
@@ -135,8 +133,6 @@ def measured(regs, tmp_path_factory) -> dict:
 @pytest.mark.parametrize("rig", ["sample", "kaiju", "moved"])
 @pytest.mark.parametrize("fmt", ["fbx", "glb", "gltf", "bvh"])
 def test_reimport_matches_the_rig(measured, rig, fmt):
-    if rig not in measured:
-        pytest.skip(f"rig {rig} is not there")
     e = measured[rig]["errors"][fmt]
     assert not e["missing_bones"], e
     checked = ("heads", "heads_all", "skin", "skin_all") if fmt == "bvh" else ("world", "world_all", "skin", "skin_all")
@@ -153,8 +149,6 @@ def test_reimport_matches_the_rig(measured, rig, fmt):
 
 @pytest.mark.parametrize("rig", ["sample", "kaiju", "moved"])
 def test_blend_holds_the_channels(measured, rig):
-    if rig not in measured:
-        pytest.skip(f"rig {rig} is not there")
     e = measured[rig]["errors"]["blend"]
     assert e["action"] == "rigfit" and e["frame_range"] == [TIMINGS[rig][0], TIMINGS[rig][0] + 4]
     assert e["fps"] == pytest.approx(TIMINGS[rig][1], rel=1e-9)

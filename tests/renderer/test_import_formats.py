@@ -17,7 +17,7 @@ import pytest
 from conftest import FIXTURES, REPO, run_python, subprocess_env
 
 from cli_cases import (  # noqa: F401  (kaiju_reg is a fixture)
-    RIGFIT, KAIJU, TIMEOUT_S, PREFIX, needs_kaiju, _env, rigfit, assert_clean_error, assert_ok, snapshot, Case, minimal_png,
+    RIGFIT, KAIJU, TIMEOUT_S, PREFIX, _env, rigfit, assert_clean_error, assert_ok, snapshot, Case, minimal_png,
     controls_of, kaiju_reg, _zip,
 )
 
@@ -25,8 +25,6 @@ from cli_cases import (  # noqa: F401  (kaiju_reg is a fixture)
 @pytest.fixture(scope="module")
 def kaiju_exports(tmp_path_factory) -> dict[str, Path]:
     """kaiju exported by bpy (in a subprocess) as .fbx and as GLTF_SEPARATE (.gltf + .bin + textures)."""
-    if not KAIJU.is_file():
-        pytest.skip(f"shared rig {KAIJU} is not there")
     folder = tmp_path_factory.mktemp("kaiju_exports")
     (folder / "fbx").mkdir()
     (folder / "gltf").mkdir()
@@ -46,7 +44,6 @@ def kaiju_exports(tmp_path_factory) -> dict[str, Path]:
 
 
 # -- other formats ----------------------------------------------------------------------------------
-@needs_kaiju
 def test_fbx_rig(kaiju_exports, kaiju_reg, tmp_path):
     out = tmp_path / "reg"
     proc = assert_ok(rigfit("register", kaiju_exports["fbx"], "--out", out, cwd=tmp_path))
@@ -57,7 +54,6 @@ def test_fbx_rig(kaiju_exports, kaiju_reg, tmp_path):
     assert set(controls_of(out)) == set(controls_of(kaiju_reg))
 
 
-@needs_kaiju
 def test_zip_with_glb_and_texture(kaiju_reg, tmp_path):
     rig = _zip(tmp_path / "kaiju.zip", [("kaiju/kaiju-base.glb", KAIJU.read_bytes()),
                                         ("kaiju/textures/dummy.png", minimal_png())])
@@ -68,7 +64,6 @@ def test_zip_with_glb_and_texture(kaiju_reg, tmp_path):
     assert summary["facial_controls"] == controls_of(kaiju_reg)
 
 
-@needs_kaiju
 def test_zipped_gltf_separate(kaiju_exports, kaiju_reg, tmp_path):
     folder = kaiju_exports["gltf_dir"]
     files = sorted(p for p in folder.iterdir() if p.is_file())

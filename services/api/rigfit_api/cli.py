@@ -1,4 +1,4 @@
-"""`rigfit`: the command line of shared/docs/CONTRACT.md.
+"""`rigfit`: the command line of docs/contract.md.
 
 One parser for every verb. Each verb's work lives in its service package and is imported only when
 that verb runs (so `rigfit --help` and the gateway never import bpy). Every flag can also come from

@@ -5,7 +5,7 @@ Contract:
   frames (DATA/jobs/<id>/job.json: fps, start_frame, rig_sha256, armature, registration_bundle, method), so
   the document stays the same even after its rig is deleted.
 - `animation_document(settings, store, job)` -> (document, partial): the rigfit.animation/1 document
-  (CONTRACT.md; the fields rigfit_trainer.fit.fit_frames writes) of the job's done frames in n order, frame n
+  (docs/contract.md; the fields rigfit_trainer.fit.fit_frames writes) of the job's done frames in n order, frame n
   keyed at start_frame + n (failed frames are absent). `partial` is True while the job may still add frames
   (queued/running); the document then carries `"partial": true`.
 - `export_file(settings, store, job, fmt)` -> the path of DATA/jobs/<id>/animation.<ext>, exported on first

@@ -1,4 +1,4 @@
-"""`rigfit keys create NAME | list | revoke NAME [--data DIR | --database URL]` (CONTRACT.md command line).
+"""`rigfit keys create NAME | list | revoke NAME [--data DIR | --database URL]` (docs/contract.md command line).
 
 `create` prints the new key alone on stdout (so `KEY=$(rigfit keys create ci)` works): only its sha256 is
 stored, so it is shown this once. `list` prints a table (name, prefix, created, revoked; times in UTC).

@@ -2,7 +2,7 @@
 
 A registration folder holds `scene.blend` (the rig as imported, animation detached, camera and render
 settings applied) and `registration.json`. `BlenderEngine.load` opens the scene with scripts off;
-`render` sets absolute pose channels (CONTRACT.md pose format), renders, and returns (H, W, 3) uint8
+`render` sets absolute pose channels (docs/contract.md pose format), renders, and returns (H, W, 3) uint8
 RGB arrays. Bones and shape keys a pose leaves out keep their neutral values. No result cache: every
 pose is rendered.
 """

@@ -1,6 +1,6 @@
 """Pure numpy geometry for registration: facing direction and the face camera (no bpy).
 
-Conventions (CONTRACT.md): the camera looks along its local -Z with local +Y up; its world matrix is
+Conventions (docs/contract.md): the camera looks along its local -Z with local +Y up; its world matrix is
 written as 4 rows. Characters stand with +Z up and face one of -Y, +Y, +X, -X.
 """
 

@@ -1,7 +1,7 @@
 """Impact maps: each control's own normalised vertex weights seen from the registration camera,
 and influence maps: how far each vertex moves when the control is probed (normalised to 1).
 
-Method (no weight-paint viewport in background mode, see BLENDER_NOTES): weights go into a float
+Method (no weight-paint viewport in background mode, see docs/blender_notes.md): weights go into a float
 colour attribute (POINT domain), three bones per render in R, G, B, with flat light, colour type
 VERTEX and the Raw view transform; the 16-bit render is split into 16-bit grayscale PNGs (65535 =
 full weight). Meshes that are not skinned render black so they still occlude.

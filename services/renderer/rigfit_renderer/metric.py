@@ -1,4 +1,4 @@
-"""The quality metric of CONTRACT.md ("Quality metric"): face vertices of poses, and the ratios on them.
+"""The quality metric of docs/contract.md ("Quality metric"): face vertices of poses, and the ratios on them.
 
 Used by the bench and the tests only; the fitter never sees ground truth and never imports this module.
 

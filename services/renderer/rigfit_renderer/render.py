@@ -3,7 +3,7 @@
 `neutral.png`, `rigfit render` and the render worker all go through `render_rgb`, on a scene
 configured once by `apply_settings` from the registration's recorded `render` and `camera`.
 Readback: Render Result -> BMP in /dev/shm -> numpy (the cheapest path in background mode,
-see shared/docs/BLENDER_NOTES.md).
+see docs/blender_notes.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Per-control search spaces (pure Python): defaults scaled to the face, locks, limit constraints.
 
-Ranges are deltas from the bone's neutral channels in pose-bone local space (CONTRACT.md):
+Ranges are deltas from the bone's neutral channels in pose-bone local space (docs/contract.md):
 location = neutral + delta (metres, bone-local axes); rotation = q_neutral * q(Euler XYZ deltas, deg).
 """
 

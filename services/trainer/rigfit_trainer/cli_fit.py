@@ -1,4 +1,4 @@
-"""`rigfit fit RIG_OR_REG FRAME... --out ANIM.(json|fbx|bvh|glb|blend)` (CONTRACT.md command line).
+"""`rigfit fit RIG_OR_REG FRAME... --out ANIM.(json|fbx|bvh|glb|blend)` (docs/contract.md command line).
 
 A rig file is registered first (`rigfit register`, in a subprocess: the trainer never imports bpy); the
 frames are fitted through the embedded pool (`--workers N`) or an existing one (`--broker ADDR`); the

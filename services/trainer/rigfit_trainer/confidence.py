@@ -1,4 +1,4 @@
-"""How far to trust a frame's fit: `confidence` (0..1) and `flags` (CONTRACT.md animation JSON).
+"""How far to trust a frame's fit: `confidence` (0..1) and `flags` (docs/contract.md animation JSON).
 
     check = FaceCheck(neutral_img)            # once per rig and control set
     if check.no_face(target): ...             # before fitting: skip, hold the start pose, flag "no_face"

@@ -153,7 +153,7 @@ def fit_frame(method, check: FaceCheck, target: np.ndarray, space: ControlSpace,
 
 
 def frame_fields(space: ControlSpace, fit: FrameFit, expressiveness: float) -> dict:
-    """The animation frame's fields of a fitted frame (CONTRACT.md): loss, confidence, flags, bones (absolute
+    """The animation frame's fields of a fitted frame (docs/contract.md): loss, confidence, flags, bones (absolute
     channels), shape_keys."""
     pose = space.to_pose(fit.u, expressiveness)
     return {"loss": fit.loss, "confidence": fit.confidence, "flags": fit.flags,

@@ -1,6 +1,6 @@
 """Target frames in: image files, folders of images (natural sort) or one video (PyAV).
 
-Contract (CONTRACT.md, command line): frames of the registration's aspect ratio are resampled to its
+Contract (docs/contract.md, command line): frames of the registration's aspect ratio are resampled to its
 resolution; RGBA is composited on the registration's background; grayscale is expanded; any other aspect
 ratio is an error. Each frame comes out as (source label, (H, W, 3) uint8 RGB) or as a FrameError for that
 frame alone, so one bad frame does not lose the others.

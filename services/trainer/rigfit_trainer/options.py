@@ -1,4 +1,4 @@
-"""Job options (CONTRACT.md "Job options"): parsed once, refused loudly when not supported yet.
+"""Job options (docs/contract.md "Job options"): parsed once, refused loudly when not supported yet.
 
 {"method": NAME, "budget": {"renders": N} | {"seconds": S} | {"iterations": N}, "bones": [NAMES],
  "smoothing": 0..1, "expressiveness": 0..2, "head_motion": true|false}

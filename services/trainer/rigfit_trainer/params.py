@@ -7,7 +7,7 @@ space has a head row (`bone_names` are these bone rows), then the registered sha
 (C, 6) array, so every method treats both kinds of rows alike.
 
 Bone row c: axes 0-2 are location deltas (metres, bone-local) and 3-5 rotation deltas (Euler XYZ, degrees),
-each mapped linearly from u in [0, 1] to its search-space range [lo, hi] (CONTRACT.md):
+each mapped linearly from u in [0, 1] to its search-space range [lo, hi] (docs/contract.md):
 delta = lo + u * (hi - lo). The neutral pose is u = u_neutral (delta 0; 0.5 for symmetric ranges). A channel
 with lo == hi (locked, or ineffective) is not free: its u is ignored. Results convert to ABSOLUTE
 channels: location = neutral + delta, rotation = q_neutral * q(Euler XYZ deltas).

@@ -3,7 +3,7 @@
     smooth_frames(frames, smoothing, fps) -> list[dict]
 
 Contract:
-- `frames`: rigfit.animation/1 frame dicts (CONTRACT.md "Pose and animation JSON"). Returns NEW dicts (deep
+- `frames`: rigfit.animation/1 frame dicts (docs/contract.md "Pose and animation JSON"). Returns NEW dicts (deep
   copies: the input is never modified), ordered by "frame", with the same keys; only the values of the bone
   channels (location, rotation_quaternion, scale) and of "shape_keys" change. smoothing <= 0 (or NaN) gives
   equal copies; smoothing > 1 counts as 1.

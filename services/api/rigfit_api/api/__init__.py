@@ -1,1 +1,1 @@
-"""The HTTP layer: dependencies, schemas and routes (CONTRACT.md, HTTP)."""
+"""The HTTP layer: dependencies, schemas and routes (docs/contract.md, HTTP)."""

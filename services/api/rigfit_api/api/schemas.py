@@ -1,4 +1,4 @@
-"""Request and response bodies of the HTTP contract (CONTRACT.md, "HTTP"), in Create/Public sets.
+"""Request and response bodies of the HTTP contract (docs/contract.md, "HTTP"), in Create/Public sets.
 
 Public models are what the gateway answers; the multipart forms of POST /rigs and POST /jobs are parsed by
 the routes themselves (so the API key is checked before the upload is read) and described for OpenAPI by
@@ -59,7 +59,7 @@ class JobCreate(BaseModel):
     """The form fields of POST /jobs besides the `frames` files."""
 
     rig_id: str
-    options: str | None = Field(None, description="job options as JSON (CONTRACT.md, Job options)")
+    options: str | None = Field(None, description="job options as JSON (docs/contract.md, Job options)")
     fps: float | None = Field(None, gt=0, description="frames per second (default: the video's, else 24)")
     start_frame: int = Field(0, ge=0, description="scene frame of the first input frame")
 

@@ -91,7 +91,7 @@ class Frame:
     source: str
     state: str             # one of FRAME_STATES
     attempts: int
-    result: dict | None    # the animation frame of CONTRACT.md without "frame", once done
+    result: dict | None    # the animation frame of docs/contract.md without "frame", once done
     loss: float | None
     error: str | None
     seconds: float | None

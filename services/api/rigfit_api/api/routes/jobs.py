@@ -1,4 +1,4 @@
-"""/jobs: create (upload frames), list, read, events, previews, animation, cancel (CONTRACT.md, HTTP).
+"""/jobs: create (upload frames), list, read, events, previews, animation, cancel (docs/contract.md, HTTP).
 
 - POST /jobs (multipart: `rig_id`, 1+ `frames` files (images, one zip of images, or one video), optional
   `options` JSON, optional `fps`, `start_frame`): every frame is decoded and checked before anything is

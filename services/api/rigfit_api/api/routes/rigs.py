@@ -1,4 +1,4 @@
-"""/rigs: upload (register), list, read, images, delete (CONTRACT.md, HTTP).
+"""/rigs: upload (register), list, read, images, delete (docs/contract.md, HTTP).
 
 - POST /rigs (multipart: `file`, optional `armature`, `head_bone`, `include`, `exclude`): 201 with the new
   rig, or 200 with the existing one when this key uploaded the same bytes before (see rigfit_api.registrar).
