@@ -28,15 +28,16 @@ class Probe:
 
 
 def probe_bones(arm: bpy.types.Object, meshes: list[str], bones: list[str], base: np.ndarray,
-                step: float) -> dict[str, Probe]:
+                steps: dict[str, float]) -> dict[str, Probe]:
     """Perturb each bone's own channels in turn (restoring them after) and measure what moves.
 
     Preconditions: pose bones use rotation mode QUATERNION; `base` (N, 3) are the evaluated positions
-    at the neutral pose; `step` is the location perturbation in metres (bone-local, all 3 axes).
+    at the neutral pose; `steps[bone]` is its location perturbation in the bone's own location units (all 3
+    axes), so that every bone moves the same distance in the world whatever the rig's units.
     """
     out: dict[str, Probe] = {}
     for name in bones:
-        pb = arm.pose.bones[name]
+        pb, step = arm.pose.bones[name], steps[name]
         loc0 = pb.location.copy()
         rot0 = pb.rotation_quaternion.copy()
         pb.location = loc0 + mathutils.Vector((step, 0.7 * step, 0.5 * step))

@@ -26,7 +26,7 @@ from rigfit_proto.registration import (
     SkinPattern,
 )
 
-from . import geometry, naming, search_space, skin_pattern
+from . import geometry, naming, search_space, skin_pattern, structure, textures
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
 from .impact import impact_filename, render_vertex_maps
@@ -88,14 +88,12 @@ def _follows_bones(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> bool:
     return False
 
 
-def _render_settings(meshes: list[str]) -> RenderSettings:
-    textured = any(
-        n.type == "TEX_IMAGE" and n.image is not None
-        for m in meshes for slot in bpy.data.objects[m].material_slots
-        if slot.material and slot.material.use_nodes for n in slot.material.node_tree.nodes
-    )
-    return RenderSettings(engine="BLENDER_WORKBENCH", light="STUDIO", color_type="TEXTURE" if textured else "MATERIAL",
-                          aa="OFF", background=(0.0, 0.0, 0.0), view_transform="Standard")
+def _location_scale(arm: bpy.types.Object, pb: bpy.types.PoseBone) -> float:
+    """World metres per unit of the bone's own location channel at the current pose: the armature object's
+    scale, its parents' (an empty above it) and the bone chain's scales, as Blender applies them."""
+    m = (arm.matrix_world @ pb.matrix @ pb.matrix_basis.inverted()).to_3x3()
+    s = float(np.cbrt(abs(m.determinant())))
+    return s if s > 1e-12 else 1.0
 
 
 def _hide_helpers(arm: bpy.types.Object, meshes: list[str]) -> None:
@@ -103,6 +101,32 @@ def _hide_helpers(arm: bpy.types.Object, meshes: list[str]) -> None:
     for o in bpy.data.objects:
         if o.type == "MESH" and o.name not in meshes and o.parent != arm:
             o.hide_render = True
+
+
+def _find_head(tree: naming.BoneTree, weighted: set[str], weights: list, base: np.ndarray, warnings: list[str]) -> str:
+    """The head bone: by name across naming schemes; when no name qualifies (or the named one deforms nothing
+    below it), by structure (structure.py), with a warning naming the bone chosen."""
+    try:
+        head = naming.detect_head_bone(tree, weighted)
+        if any(d in weighted for d in tree.descendants(head)) or head in weighted:
+            return head
+    except naming.HeadBoneNotFound:
+        pass
+
+    def extent(bone: str) -> float:
+        w = subtree_weight(weights, {bone, *tree.descendants(bone)})
+        return float(np.ptp(base[w > 0], axis=0).max()) if (w > 0).any() else 0.0
+
+    try:
+        head = structure.head_by_structure(tree, weighted, extent, float(np.ptp(base, axis=0).max()) if len(base) else 0.0)
+    except structure.NoHeadStructure:
+        raise RegistrationError(
+            "no head bone found by name (tried head, Head, mHead, DEF-head, DEF-spine.006, mixamorig:Head, "
+            "J_Bip_C_Head, ...) nor by structure (no bone carries a group of weighted bones): "
+            "pass --head-bone NAME") from None
+    warnings.append(f"no bone is named like a head: took {head!r}, the bone that carries the face's bones "
+                    "(pass --head-bone NAME if wrong)")
+    return head
 
 
 def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> ImpactNode:
@@ -151,12 +175,9 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             close = get_close_matches(head_bone, list(tree.parent), n=3)
             raise RegistrationError(f"no bone named {head_bone!r} in armature {arm.name!r}"
                                     + (f"; did you mean {', '.join(close)}?" if close else ""))
-        try:
-            head = head_bone or naming.detect_head_bone(tree, weighted)
-        except naming.HeadBoneNotFound as e:
-            raise RegistrationError(str(e)) from None
-        below = tree.descendants(head)
         base = evaluated_positions(meshes)
+        head = head_bone or _find_head(tree, weighted, weights, base, warnings)
+        below = tree.descendants(head)
         # the face region: the head and what hangs below it, hair and other spring bones left out
         region_w = subtree_weight(weights, {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")})
         region = region_w >= 0.5 if (region_w >= 0.5).any() else region_w > 0
@@ -185,7 +206,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
                 excluded.append(ExcludedBone(name=b, reason=reason))
             else:
                 candidates.append(b)
-        probes = probe_bones(arm, meshes, candidates, base, step=0.05 * face_height)
+        units = {b: _location_scale(arm, arm.pose.bones[b]) for b in candidates}
+        probes = probe_bones(arm, meshes, candidates, base, steps={b: 0.05 * face_height / units[b] for b in candidates})
         tol = MOVE_TOL * face_height
         controls, face_mask, face_move = [], np.zeros(len(base), bool), np.zeros(len(base))
         for b in candidates:
@@ -224,7 +246,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
             info = search_space.ChannelInfo(
                 lock_location=tuple(pb.lock_location), lock_rotation=tuple(pb.lock_rotation),
                 location_effective=bool((p.location > tol).any()), rotation_effective=bool((p.rotation > tol).any()),
-                is_eye=naming.is_eye(b), location_limits=tuple(loc_lim), rotation_limits_deg=tuple(rot_lim))
+                is_eye=naming.is_eye(b), location_limits=tuple(loc_lim), rotation_limits_deg=tuple(rot_lim),
+                location_scale=units[b])
             own = own_weight(weights, b)
             facial.append(FacialControl(
                 name=b, parent=tree.parent[b], weighted=bool(own.max(initial=0) > 0), vertices=int((own > 0).sum()),
@@ -241,7 +264,9 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
                       for m in meshes if bpy.data.objects[m].data.shape_keys
                       for kb in bpy.data.objects[m].data.shape_keys.key_blocks[1:]]
 
-        settings = _render_settings(meshes)
+        if missing := textures.drop_missing_images(meshes):
+            warnings.append(textures.missing_warning(missing))
+        settings = textures.render_settings(meshes)
         _hide_helpers(arm, meshes)
         if settings.color_type == "MATERIAL":  # no image texture: a baked skin pattern flow can follow
             shown = [o.name for o in bpy.data.objects if o.type == "MESH" and not o.hide_render]

@@ -1,0 +1,136 @@
+#!/usr/bin/env python3
+"""The rig zoo (not a test): every bundled rig and generated variants of it, fitted with the default method.
+
+    .venv/bin/python bench/zoo.py [--quick] [--rigs sample,kaiju,...] [--variants base,units:0.01,...]
+        [--kinds clean,degraded,warped] [--random N] [--work var/zoo] [--out var/zoo/fit.jsonl]
+
+Rigs: the sample rig and every rig of rigs/ (README there). Variants (rigfit_renderer.variants, made once under
+WORK/rigs): `base` (the file as it is) and each variant of VARIANTS that applies to the rig (`no_textures` only
+where it has image textures, `jaw_children` only where a bone is named like a jaw). Per rig x variant: the
+registration, ground truths and targets of bench/targets.py, and the fits of bench/fit.py (one embedded pool)
+with the rig's default method (`flow` when the registration's rig model is exact, else `approximator`) and the
+`neutral` pseudo-method, from the neutral pose, with the default budget of bench/fit.py; head motion on, as
+`rigfit fit`'s defaults. Rows go to --out (JSONL, resumable, bench/fit.py's format; rig names are
+`rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and worst, the share of frames worse than
+neutral (ratio2d > 1), s/frame; a variant whose registration fails is a row with its one-line error.
+--quick (CI smoke): the sample rig, variants base and units:0.1, clean targets, 2 expressions + 1 random.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import fit as bench_fit  # noqa: E402  (bench/fit.py)
+import targets  # noqa: E402  (bench/targets.py)
+
+REPO = targets.REPO
+BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju-base.glb",
+             "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm",
+             "rocketbox_f01": REPO / "rigs/rocketbox_f01/Female_Adult_01_facial.fbx",
+             "sumerian_alien": REPO / "rigs/sumerian_alien/alien.gltf",
+             "sumerian_cristine": REPO / "rigs/sumerian_cristine/cristine.gltf"}
+VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
+            "jaw_children", "no_head_name", "no_textures", "fbx", "gltf")
+TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
+NO_JAW = {"kaiju"}  # its jaw is `Chin`, found by the variant too; listed here when a rig has none
+
+
+def variant_file(rig: str, variant: str, work: Path) -> Path:
+    """The rig file of `variant` (made once, under WORK/rigs)."""
+    if variant == "base":
+        return BASE_RIGS[rig]
+    suffix = {"fbx": ".fbx", "gltf": ".glb"}.get(variant, ".blend")
+    out = work / "rigs" / f"{rig}-{variant.replace(':', '_')}{suffix}"
+    if not out.is_file():
+        proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.variants", str(BASE_RIGS[rig]), variant, str(out)],
+                              capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0 or not out.is_file():
+            lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
+            raise RuntimeError(f"variant {variant} of {rig} could not be made: {lines[-1] if lines else proc.returncode}")
+    return out
+
+
+def applies(rig: str, variant: str) -> bool:
+    return not ((variant == "no_textures" and rig not in TEXTURED) or (variant == "jaw_children" and rig in NO_JAW))
+
+
+def default_method(reg_dir: Path) -> str:
+    reg = json.loads((reg_dir / "registration.json").read_text())
+    return "flow" if (reg.get("rig_model") or {}).get("exact") else "approximator"
+
+
+def summary(rows: list[dict], errors: dict[str, str]) -> str:
+    head = ["rig", "variant", "method", "kind", "n", "r2d_mean", "r2d_worst", "worse_than_neutral", "s/frame"]
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["method"] != "neutral" and "error" not in r and r.get("ratio2d") is not None:
+            rig, _, variant = r["rig"].partition("/")
+            groups.setdefault((rig, variant, r["method"], r["kind"]), []).append(r)
+    lines = []
+    for (rig, variant, method, kind), rs in sorted(groups.items()):
+        r2 = np.array([r["ratio2d"] for r in rs])
+        lines.append([rig, variant, method, kind, str(len(rs)), f"{r2.mean():.3f}", f"{r2.max():.3f}",
+                      f"{(r2 > 1).mean():.0%}", f"{np.mean([r['seconds'] for r in rs]):.2f}"])
+    for name, err in sorted(errors.items()):
+        rig, _, variant = name.partition("/")
+        lines.append([rig, variant, "-", "-", "0", "-", "-", "-", f"FAILED: {err[:120]}"])
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt = lambda cells: "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
+    return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, lines)])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--rigs", default=None, help=f"comma list of {','.join(BASE_RIGS)}")
+    ap.add_argument("--variants", default=None, help=f"comma list of {','.join(VARIANTS)}")
+    ap.add_argument("--kinds", default=None)
+    ap.add_argument("--random", type=int, default=None)
+    ap.add_argument("--work", type=Path, default=REPO / "var/zoo")
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    rigs = (a.rigs or ("sample" if a.quick else ",".join(BASE_RIGS))).split(",")
+    variants = (a.variants or ("base,units:0.1" if a.quick else ",".join(VARIANTS))).split(",")
+    kinds = a.kinds or ("clean" if a.quick else "clean,degraded,warped")
+    n_random = a.random if a.random is not None else (1 if a.quick else 4)
+    out = a.out or a.work / "fit.jsonl"
+    for bad in [r for r in rigs if r not in BASE_RIGS] + [v for v in variants if v.partition(":")[0] not in
+                                                          {x.partition(":")[0] for x in VARIANTS}]:
+        ap.error(f"unknown rig or variant {bad!r}")
+    errors: dict[str, str] = {}
+    names = []
+    for rig in rigs:
+        for variant in variants:
+            if not applies(rig, variant):
+                continue
+            name = f"{rig}/{variant}"
+            try:
+                targets.RIGS[name] = variant_file(rig, variant, a.work)
+                method = default_method(targets.register(name, a.work))
+            except (RuntimeError, subprocess.TimeoutExpired) as e:
+                errors[name] = str(e).splitlines()[-1] if str(e) else type(e).__name__
+                continue
+            argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--kinds", kinds, "--random", str(n_random),
+                        "--head-motion", "--out", str(out), "--work", str(a.work)]
+            if a.quick:
+                argv_fit.append("--quick")
+            try:
+                bench_fit.main(argv_fit)
+            except SystemExit as e:  # a rig without a head row: fit it without head motion
+                print(f"{name}: {e}; fitted without head motion", file=sys.stderr)
+                bench_fit.main([x for x in argv_fit if x != "--head-motion"])
+            names.append(name)
+    rows = [r for r in bench_fit.load_rows(out).values() if r["rig"] in names]
+    print("\n## rig zoo: default method, head motion, from neutral; ratio2d: 0 perfect, 1 = neutral\n")
+    print(summary(rows, errors))
+    return 1 if errors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""Image textures of a rig: which ones Blender can actually show, and the render settings that follow.
+
+A texture whose file is missing (an FBX naming `D:/temp/.../f001_body.tga`, a zip without its textures)
+renders flat magenta in Workbench: worse than no texture, since flow would follow nothing and every frame
+would look unlike the deepfake of a textured face. Missing images are taken out of their materials (the
+material's own colour shows instead) and named in a warning by file name only (never a path); a rig left
+without any image texture is untextured and gets the baked skin pattern (skin_pattern.py).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path, PureWindowsPath
+
+import bpy
+
+from rigfit_proto.registration import RenderSettings
+
+
+def _image_ok(img: bpy.types.Image) -> bool:
+    """True when Blender has pixels for the image: packed, generated, or a file that exists."""
+    if img.packed_file is not None or img.source in ("GENERATED", "VIEWER"):
+        return True
+    path = bpy.path.abspath(img.filepath, library=img.library) if img.filepath else ""
+    return bool(path) and Path(path).is_file()
+
+
+def _file_name(img: bpy.types.Image) -> str:
+    raw = img.filepath or img.name
+    return PureWindowsPath(raw).name or Path(raw).name or img.name  # both separators: FBX paths come from Windows
+
+
+def _image_nodes(meshes: list[str]):
+    for m in meshes:
+        for slot in bpy.data.objects[m].material_slots:
+            mat = slot.material
+            if mat and mat.use_nodes and mat.node_tree:
+                for n in mat.node_tree.nodes:
+                    if n.type == "TEX_IMAGE" and n.image is not None:
+                        yield n
+
+
+def drop_missing_images(meshes: list[str]) -> list[str]:
+    """Unlink image textures without pixels from the meshes' materials; returns their file names (sorted)."""
+    missing: set[str] = set()
+    gone: set[str] = set()
+    for node in list(_image_nodes(meshes)):
+        if not _image_ok(node.image):
+            missing.add(_file_name(node.image))
+            gone.add(node.image.name)
+            node.image = None
+    for name in gone:  # nothing else shows them: out of the file, so packing does not trip over them
+        img = bpy.data.images.get(name)
+        if img is not None and img.users == 0:
+            bpy.data.images.remove(img)
+    return sorted(missing)
+
+
+def render_settings(meshes: list[str]) -> RenderSettings:
+    """Workbench settings: TEXTURE colour when some mesh shows an image texture, else MATERIAL."""
+    textured = any(True for _ in _image_nodes(meshes))
+    return RenderSettings(engine="BLENDER_WORKBENCH", light="STUDIO", color_type="TEXTURE" if textured else "MATERIAL",
+                          aa="OFF", background=(0.0, 0.0, 0.0), view_transform="Standard")
+
+
+def missing_warning(names: list[str]) -> str:
+    shown = ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+    return (f"{len(names)} image texture(s) not found, rendered without them: {shown} (put them beside the rig "
+            "file, or upload a zip with the textures)")

@@ -1,0 +1,171 @@
+"""Rig variants for the rig zoo and the registration tests: the same character, one assumption broken.
+
+    python -m rigfit_renderer.variants RIG VARIANT OUT   (OUT: .blend; .fbx / .glb for the round trips)
+
+Each variant keeps the character's look (the same face in the same place in the world, unless the variant is
+about size) and changes one thing a rig from another pipeline may do differently:
+
+| variant | what changes |
+|---|---|
+| `units:S` | bone and mesh data in units of S metres under an armature object scale S (FBX in cm: S = 0.01) |
+| `applied:S` | the whole character S times its size, applied (object scale 1) |
+| `rotated` | the data rotated -90 deg about X under an armature object rotated +90 deg (a Y-up export) |
+| `parent_empty` | an empty of scale 0.1 above the armature, the data 10x (a parent empty with units) |
+| `posed` | the neutral is a pose away from rest (face bones turned a few degrees, not reset to rest) |
+| `jaw_children` | the jaw's weights moved to a new child bone: the jaw carries none and moves the face through it |
+| `no_head_name` | every bone whose name says "head" renamed: the head must be found by structure |
+| `no_textures` | every image texture points at a file that is not there |
+| `fbx`, `gltf` | an export through Blender's FBX / glTF exporter (OUT's suffix) |
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import bpy
+import mathutils
+
+from . import naming
+from .importer import import_rig
+from .rigdata import bone_tree, mesh_weights
+
+VARIANTS = ("units", "applied", "rotated", "parent_empty", "posed", "jaw_children", "no_head_name", "no_textures",
+            "fbx", "gltf")
+
+
+def _objects(arm, meshes):
+    return [arm, *(bpy.data.objects[m] for m in meshes if bpy.data.objects[m].parent is None)]
+
+
+def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
+    """Apply `m` (about the world origin) to the armature and its meshes' DATA; world placement unchanged
+    afterwards only when the caller puts the inverse back as an object transform."""
+    for o in _objects(arm, meshes):
+        o.matrix_world = m @ o.matrix_world
+    bpy.ops.object.select_all(action="DESELECT")
+    for o in [arm, *(bpy.data.objects[n] for n in meshes)]:
+        o.select_set(True)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.transform_apply(location=False, rotation=True, scale=True)
+
+
+def _units(arm, meshes, s: float) -> None:
+    _transform_data(arm, meshes, mathutils.Matrix.Scale(1.0 / s, 4))
+    for o in _objects(arm, meshes):
+        o.matrix_world = mathutils.Matrix.Scale(s, 4) @ o.matrix_world
+
+
+def _rotated(arm, meshes) -> None:
+    r = mathutils.Matrix.Rotation(math.radians(-90), 4, "X")
+    _transform_data(arm, meshes, r)
+    for o in _objects(arm, meshes):
+        o.matrix_world = r.inverted() @ o.matrix_world
+
+
+def _parent_empty(arm, meshes) -> None:
+    _transform_data(arm, meshes, mathutils.Matrix.Scale(10.0, 4))
+    empty = bpy.data.objects.new("RigRoot", None)
+    bpy.context.scene.collection.objects.link(empty)
+    empty.scale = (0.1, 0.1, 0.1)
+    bpy.context.view_layer.update()
+    for o in _objects(arm, meshes):
+        world = o.matrix_world.copy()
+        o.parent = empty
+        o.matrix_world = world
+
+
+def _face_bones(arm, meshes) -> tuple[str, list[str]]:
+    tree = bone_tree(arm)
+    weighted = {b for mw in mesh_weights(arm, meshes) for i, b in enumerate(mw.bones) if mw.weights[:, i].max() > 0}
+    head = naming.detect_head_bone(tree, weighted)
+    return head, [b for b in tree.descendants(head) if b in weighted and not naming.name_exclusion(b)]
+
+
+def _posed(arm, meshes) -> None:
+    _, face = _face_bones(arm, meshes)
+    for i, b in enumerate(face[:8]):
+        pb = arm.pose.bones[b]
+        pb.rotation_mode = "QUATERNION"
+        pb.rotation_quaternion = pb.rotation_quaternion @ mathutils.Quaternion((1, 0, 0), math.radians(4 + i % 3))
+
+
+def _jaw_children(arm, meshes) -> None:
+    head, face = _face_bones(arm, meshes)
+    jaw = next((b for b in face if any(w in b.lower() for w in ("jaw", "chin", "mandible"))), None)
+    if jaw is None:
+        raise SystemExit(f"no jaw-like bone below {head!r}")
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    eb = arm.data.edit_bones[jaw]
+    child = arm.data.edit_bones.new(jaw + "_skin")
+    child.head, child.tail, child.roll, child.parent = eb.head.copy(), eb.tail.copy(), eb.roll, eb
+    bpy.ops.object.mode_set(mode="OBJECT")
+    arm.data.bones[jaw].use_deform = False
+    for m in meshes:
+        g = bpy.data.objects[m].vertex_groups.get(jaw)
+        if g is not None:
+            g.name = jaw + "_skin"
+
+
+def _no_head_name(arm, meshes) -> None:
+    for k, b in enumerate([b for b in arm.data.bones if naming.head_score(b.name) > 0]):
+        old = b.name
+        b.name = f"bone_{k:03d}"  # Blender renames the vertex groups with the bone
+        for m in meshes:
+            g = bpy.data.objects[m].vertex_groups.get(old)
+            if g is not None:
+                g.name = b.name
+
+
+def _no_textures(arm, meshes) -> None:
+    for img in bpy.data.images:
+        if img.source == "FILE":
+            if img.packed_file is not None:
+                img.unpack(method="REMOVE")
+            img.filepath = f"//missing_textures/{bpy.path.clean_name(img.name)}.png"
+
+
+def make_variant(rig: Path, variant: str, out: Path) -> None:
+    name, _, arg = variant.partition(":")
+    if name not in VARIANTS:
+        raise SystemExit(f"unknown variant {variant!r}: one of {', '.join(VARIANTS)}")
+    with tempfile.TemporaryDirectory(prefix="rigfit-variant-") as tmp:
+        r = import_rig(rig, tmp)
+        arm, meshes = r.armature_object, r.skinned_meshes
+        if bpy.context.object and bpy.context.object.mode != "OBJECT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        {"units": lambda: _units(arm, meshes, float(arg)),
+         "applied": lambda: _transform_data(arm, meshes, mathutils.Matrix.Scale(float(arg), 4)),
+         "rotated": lambda: _rotated(arm, meshes), "parent_empty": lambda: _parent_empty(arm, meshes),
+         "posed": lambda: _posed(arm, meshes), "jaw_children": lambda: _jaw_children(arm, meshes),
+         "no_head_name": lambda: _no_head_name(arm, meshes), "no_textures": lambda: _no_textures(arm, meshes),
+         "fbx": lambda: None, "gltf": lambda: None}[name]()
+        bpy.context.view_layer.update()
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if name == "fbx":
+            bpy.ops.export_scene.fbx(filepath=str(out), add_leaf_bones=False, bake_anim=False)
+        elif name == "gltf":
+            bpy.ops.export_scene.gltf(filepath=str(out), export_format="GLB", export_animations=False)
+        else:
+            if name != "no_textures":
+                try:
+                    bpy.ops.file.pack_all()
+                except RuntimeError:  # textures missing already: the variant keeps them missing
+                    pass
+            bpy.ops.wm.save_as_mainfile(filepath=str(out), check_existing=False, compress=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if len(argv) != 3:
+        print(__doc__.split("\n\n")[1], file=sys.stderr)
+        return 2
+    make_variant(Path(argv[0]), argv[1], Path(argv[2]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Registration across classes of rigs, on variants of real rigs (rigfit_renderer.variants): units and object
+scale, a head found by structure, a jaw that moves the face only through a weighted child, missing textures."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import RIG_FILES, rigfit_cli, run_python, subprocess_env
+
+
+def _register(rig: Path, out: Path) -> dict:
+    proc = subprocess.run([str(rigfit_cli()), "register", str(rig), "--out", str(out)], capture_output=True,
+                          text=True, timeout=300, env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads((out / "registration.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def variant(sample_rig_blend, tmp_path_factory):
+    root = tmp_path_factory.mktemp("variants")
+    done = {}
+
+    def get(name: str, rig: Path = sample_rig_blend) -> dict:
+        if (name, rig) not in done:
+            out = root / f"{rig.stem}-{name.replace(':', '_')}.blend"
+            run_python(["-m", "rigfit_renderer.variants", rig, name, out], timeout=300)
+            done[name, rig] = _register(out, root / f"reg-{out.stem}")
+        return done[name, rig]
+    return get
+
+
+@pytest.fixture(scope="module")
+def base(registered):
+    return json.loads((registered("sample") / "registration.json").read_text())
+
+
+@pytest.mark.parametrize("units", ["units:0.1", "units:100"])
+def test_units_give_the_same_registration_in_the_rigs_own_terms(base, variant, units):
+    s = float(units.split(":")[1])
+    reg = variant(units)
+    assert reg["head_bone"] == base["head_bone"] and reg["face_height"] == pytest.approx(base["face_height"], rel=1e-3)
+    got = {c["name"]: c["search_space"] for c in reg["facial_controls"]}
+    want = {c["name"]: c["search_space"] for c in base["facial_controls"]}
+    assert got.keys() == want.keys()
+    for name, sp in want.items():  # location in the bone's own units: 1/s as many of them; rotation unchanged
+        for (lo, hi), (lo2, hi2) in zip(sp["location"], got[name]["location"]):
+            assert lo2 * s == pytest.approx(lo, rel=1e-3, abs=1e-9) and hi2 * s == pytest.approx(hi, rel=1e-3, abs=1e-9)
+        assert got[name]["rotation_euler_deg"] == sp["rotation_euler_deg"]
+    assert reg["rig_model"]["exact"], reg["rig_model"]
+
+
+def test_a_head_without_a_head_name_is_found_by_structure(base, variant):
+    reg = variant("no_head_name")
+    assert reg["head_bone"] == "bone_000"  # the renamed `head`
+    assert {c["name"] for c in reg["facial_controls"]} == {c["name"] for c in base["facial_controls"]}
+    assert any("no bone is named like a head" in w and "bone_000" in w for w in reg["warnings"])
+
+
+def test_an_unweighted_jaw_with_a_weighted_child_is_a_control(variant):
+    reg = variant("jaw_children")
+    jaw = next(c for c in reg["facial_controls"] if c["name"] == "jaw")
+    assert not jaw["weighted"] and jaw["moves_vertices"] > 0
+    assert any(c["name"] == "jaw_skin" for c in reg["facial_controls"])
+
+
+def test_missing_textures_render_as_untextured_with_file_names_only(variant):
+    reg = variant("no_textures", RIG_FILES["godette"])
+    assert reg["render"]["color_type"] == "VERTEX" and reg["render"]["skin_pattern"]
+    warning = next(w for w in reg["warnings"] if "image texture(s) not found" in w)
+    assert "/" not in warning.split(":", 1)[1].split("(")[0], warning  # file names, no folder
+    assert not any("could not be packed" in w for w in reg["warnings"]), reg["warnings"]
