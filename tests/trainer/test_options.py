@@ -22,6 +22,8 @@ def test_defaults_and_method_flag():
     ('{"budget": {"frames": 1}}', "bad_options", "frames"),
     ("[1, 2]", "bad_options", "object"),
     ("{nope", "bad_options", "JSON"),
+    ('{"method_options": {"reg_dir": "/etc"}}', "bad_options", "reg_dir"),  # never a folder chosen by a job
+    ('{"method_options": {"impact_tree": {}}}', "bad_options", "impact_tree"),
 ])
 def test_refusals(text, code, words):
     with pytest.raises(OptionError) as e:

@@ -90,9 +90,9 @@ def method_for(name: str, options: dict, reg: Registration, reg_dir: str | Path)
     RigfitError (naming the method) when the method refuses its options or the rig."""
     options = dict(options)
     if name == "approximator":  # controls in impact-tree order: parents before children
-        options.setdefault("impact_tree", reg.impact_tree)
+        options["impact_tree"] = reg.impact_tree
     if name == "flow":  # it solves through the registration's rig model
-        options.setdefault("reg_dir", str(reg_dir))
+        options["reg_dir"] = str(reg_dir)
     try:
         return load_method(name, options)
     except (ValueError, TypeError) as e:

@@ -36,6 +36,9 @@ class OptionError(RigfitError):
         self.code, self.message = code, message
 
 
+INTERNAL_METHOD_OPTIONS = frozenset({"reg_dir", "impact_tree"})  # what fit.method_for fills in from the registration
+
+
 class BudgetOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
     renders: int | None = Field(None, gt=0)
@@ -58,6 +61,13 @@ class JobOptions(BaseModel):
     def _known(cls, v: str | None) -> str | None:
         if v is not None and v not in METHODS:
             raise ValueError(f"unknown method {v!r}: choose one of {', '.join(METHODS)}")
+        return v
+
+    @field_validator("method_options")
+    @classmethod
+    def _not_internal(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if taken := sorted(set(v) & INTERNAL_METHOD_OPTIONS):
+            raise ValueError(f"method_options {', '.join(taken)} come from the registration, not from a job")
         return v
 
     def to_budget(self) -> Budget:
