@@ -22,7 +22,8 @@ the registration folder), skipped with a note if the module is missing. Fitted p
 keys (old rows included): per rig x method x kind x GT set (random / hand / shapekeys): n frames, n_ratio of them
 with ratios (nearly-neutral GTs count by abs error only), mean and worst ratio2d / ratio3d / abs error in % of the
 face height, s/frame, renders/frame.
---head-motion adds a seeded head pose (within 30% of the head row's range, params.head_row) to every GT and
+--head-motion adds a seeded head pose (within 30% of the head row's range, params.head_row) to every GT but the
+neutral one and
 fits the space with the head row (as `rigfit fit`'s default head_motion does); the metric then includes the
 head's motion (face vertices in world space). Use a separate --out.
 --start encoder starts each fit where `rigfit fit` starts a first frame with a prepared rig: the better of
@@ -134,6 +135,9 @@ class RigRun:
             hr = self.space.head_row
             moved = []
             for g in self.gts:
+                if g.set == "neutral":  # the neutral frame stays neutral: what a fit adds to it is drift
+                    moved.append(g)
+                    continue
                 u = self.space.neutral()
                 rng = np.random.default_rng([args.seed, zlib.crc32(g.name.encode()), 99])
                 u[hr] = np.clip(u[hr] + np.where(self.space.free[hr], rng.uniform(-0.3, 0.3, 6), 0.0), 0, 1)

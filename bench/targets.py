@@ -10,6 +10,8 @@ Ground truth (`ground_truths`), each a `GT(name, set, pose, u)`:
     motion of the face vertices it moves is measured (`probe`); a recipe term picks the channel whose motion
     best matches the wanted direction (e.g. jaw: rotation that moves the chin down) and goes a fraction of the
     way there. "out" is away from the face centre; "left" is the character's left (image right);
+  * set "neutral": the neutral pose itself (its damaged targets measure drift: `abs2d_px`, since ratios are
+    undefined for a neutral GT);
   * set "shapekeys" (VRM rigs only): VRM blend-shape presets (a, blink, joy, blink_l) mapped to the imported
     `target_N` keys through the file's VRM extension. The methods fit the registered shape keys beside the
     bones (ControlSpace key rows), so this set measures how well they recover them.
@@ -224,7 +226,7 @@ def ground_truths(name: str, reg_dir: Path, reg, space, n_random: int, seed: int
     gts = hand_gts(space, probe(reg_dir, space, cache)) + vrm_gts(RIGS[name], reg)
     if expressions is not None:
         gts = [g for g in gts if g.name in expressions]
-    return random_gts(space, n_random, seed) + gts
+    return random_gts(space, n_random, seed) + gts + [GT("neutral", "neutral", Pose(), space.neutral())]
 
 
 # -- images ----------------------------------------------------------------------------------------------

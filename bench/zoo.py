@@ -12,7 +12,8 @@ with the rig's default method (`flow` when the registration's rig model is exact
 `neutral` pseudo-method, from the neutral pose, with the default budget of bench/fit.py; head motion on, as
 `rigfit fit`'s defaults. Rows go to --out (JSONL, resumable, bench/fit.py's format; rig names are
 `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and worst, the share of frames worse than
-neutral (ratio2d > 1), s/frame; a variant whose registration fails is a row with its one-line error.
+neutral (ratio2d > 1), the drift of the neutral frame (mean px at face vertices: what a fit
+adds to a frame with no expression), s/frame; a variant whose registration fails is a row with its one-line error.
 --quick (CI smoke): the sample rig, variants base and units:0.1, clean targets, 2 expressions + 1 random.
 """
 from __future__ import annotations
@@ -66,20 +67,23 @@ def default_method(reg_dir: Path) -> str:
 
 
 def summary(rows: list[dict], errors: dict[str, str]) -> str:
-    head = ["rig", "variant", "method", "kind", "n", "r2d_mean", "r2d_worst", "worse_than_neutral", "s/frame"]
+    head = ["rig", "variant", "method", "kind", "n", "r2d_mean", "r2d_worst", "worse_than_neutral", "neutral_drift_px",
+            "s/frame"]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        if r["method"] != "neutral" and "error" not in r and r.get("ratio2d") is not None:
+        if r["method"] != "neutral" and "error" not in r:
             rig, _, variant = r["rig"].partition("/")
             groups.setdefault((rig, variant, r["method"], r["kind"]), []).append(r)
     lines = []
     for (rig, variant, method, kind), rs in sorted(groups.items()):
-        r2 = np.array([r["ratio2d"] for r in rs])
-        lines.append([rig, variant, method, kind, str(len(rs)), f"{r2.mean():.3f}", f"{r2.max():.3f}",
-                      f"{(r2 > 1).mean():.0%}", f"{np.mean([r['seconds'] for r in rs]):.2f}"])
+        r2 = np.array([r["ratio2d"] for r in rs if r.get("ratio2d") is not None])
+        drift = [r["abs2d_px"] for r in rs if r["expression"] == "neutral"]
+        lines.append([rig, variant, method, kind, str(len(r2)), f"{r2.mean():.3f}" if len(r2) else "-",
+                      f"{r2.max():.3f}" if len(r2) else "-", f"{(r2 > 1).mean():.0%}" if len(r2) else "-",
+                      f"{drift[0]:.2f}" if drift else "-", f"{np.mean([r['seconds'] for r in rs]):.2f}"])
     for name, err in sorted(errors.items()):
         rig, _, variant = name.partition("/")
-        lines.append([rig, variant, "-", "-", "0", "-", "-", "-", f"FAILED: {err[:120]}"])
+        lines.append([rig, variant, "-", "-", "0", "-", "-", "-", "-", f"FAILED: {err[:120]}"])
     widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
     fmt = lambda cells: "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, lines)])

@@ -40,8 +40,11 @@ def test_quick_bench_neutral_is_one_and_oracle_zero(tmp_path):
     rows = _table(stdout)
     seen = {(r["method"], r["kind"], r["set"]) for r in rows}
     assert seen == {(m, k, s) for m in ("neutral", "oracle") for k in ("clean", "degraded", "warped")
-                    for s in ("hand", "random")}, stdout
+                    for s in ("hand", "random", "neutral")}, stdout
     for r in rows:
+        if r["set"] == "neutral":  # the neutral GT: no ratios (undefined), no error for either pseudo-method
+            assert r["n"] == "1" and r["n_ratio"] == "0" and r["r2d_mean"] == "-" and float(r["abs%_mean"]) == 0, r
+            continue
         assert r["rig"] == "sample" and r["n"] == "2" and r["n_ratio"] == "2", r
         want = 1.0 if r["method"] == "neutral" else 0.0
         for col in ("r2d_mean", "r2d_worst", "r3d_mean", "r3d_worst"):
@@ -49,7 +52,8 @@ def test_quick_bench_neutral_is_one_and_oracle_zero(tmp_path):
         assert (float(r["abs%_mean"]) > 0) == (r["method"] == "neutral"), r
 
     written = [json.loads(line) for line in out.read_text().splitlines()]
-    assert len(written) == 24 and {w["expression"] for w in written} == {"random0", "random1", "jaw_open", "smile"}
+    assert len(written) == 30
+    assert {w["expression"] for w in written} == {"random0", "random1", "jaw_open", "smile", "neutral"}
     clean = cv2.imread(str(shots / "sample" / "jaw_open-clean.png"))
     for kind in ("degraded", "warped"):
         img = cv2.imread(str(shots / "sample" / f"jaw_open-{kind}.png"))
@@ -57,4 +61,4 @@ def test_quick_bench_neutral_is_one_and_oracle_zero(tmp_path):
 
     again = _run(args[:-2])  # a rerun finds every key done: same table, no new rows
     assert _table(again) == rows
-    assert len(out.read_text().splitlines()) == 24
+    assert len(out.read_text().splitlines()) == 30
