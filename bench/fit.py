@@ -2,7 +2,8 @@
 """Fitting accuracy benchmark (not a test): known poses -> targets -> fits -> the docs/contract.md quality metric.
 
     .venv/bin/python bench/fit.py [--quick] [--rigs sample,kaiju,godette] [--methods neutral,oracle,approximator,...]
-        [--kinds clean,degraded,warped] [--random N] [--seed S] [--budget-renders N] [--budget-seconds S]
+        [--kinds clean,degraded,warped] [--random N] [--expressions A,B] [--seed S] [--budget-renders N]
+        [--budget-seconds S]
         [--out var/bench/fit.jsonl] [--work var/bench] [--save-targets DIR] [--start neutral|encoder]
         [--method-options JSON]
 
@@ -130,7 +131,8 @@ class RigRun:
         self.cache = args.work / "work" / name
         # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
         self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
-                                         args.random, args.seed, self.cache, QUICK_EXPRESSIONS if args.quick else None)
+                                         args.random, args.seed, self.cache,
+                                         args.expressions or (QUICK_EXPRESSIONS if args.quick else None))
         if head is not None:  # every GT also moves the head: seeded, within 30% of the head row's range
             hr = self.space.head_row
             moved = []
@@ -266,6 +268,7 @@ def parse_args(argv):
     ap.add_argument("--methods", default="neutral,oracle,approximator,cmaes,autoencoder")
     ap.add_argument("--kinds", default=None, help="comma list of clean,degraded,warped")
     ap.add_argument("--random", type=int, default=None, help="random GT poses per rig (default 6; quick 2)")
+    ap.add_argument("--expressions", default=None, help="comma list: keep only these named GTs (+ random, neutral)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget-renders", type=int, default=None)
     ap.add_argument("--budget-seconds", type=float, default=None)
@@ -283,6 +286,7 @@ def parse_args(argv):
     a.rigs = (a.rigs or ("sample" if a.quick else "sample,kaiju,godette")).split(",")
     a.kinds = (a.kinds or ("clean" if a.quick else ",".join(KINDS))).split(",")
     a.methods = a.methods.split(",")
+    a.expressions = a.expressions.split(",") if a.expressions else None
     a.random = a.random if a.random is not None else (2 if a.quick else 6)
     a.budget = Budget(renders=a.budget_renders or (40 if a.quick else 300),
                       seconds=a.budget_seconds or (20.0 if a.quick else 120.0))

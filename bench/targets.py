@@ -10,6 +10,8 @@ Ground truth (`ground_truths`), each a `GT(name, set, pose, u)`:
     motion of the face vertices it moves is measured (`probe`); a recipe term picks the channel whose motion
     best matches the wanted direction (e.g. jaw: rotation that moves the chin down) and goes a fraction of the
     way there. "out" is away from the face centre; "left" is the character's left (image right);
+  * set "region": one region (jaw, lips, lids, brows, cheeks, eyes) at three sizes (subtle 1.5 px of mean motion
+    at what its controls move, medium 4 px, large 8 px), oriented by probing like "hand";
   * set "neutral": the neutral pose itself (its damaged targets measure drift: `abs2d_px`, since ratios are
     undefined for a neutral GT);
   * set "shapekeys" (VRM rigs only): VRM blend-shape presets (a, blink, joy, blink_l) mapped to the imported
@@ -64,6 +66,17 @@ RECIPES = [
              (r"nose", (0, 1), 0.5, "any", None)]),
 ]
 VRM_PRESETS = ("a", "blink", "joy", "blink_l")
+# set "region": one face region at a time at three sizes (mean image motion of the vertices each control moves,
+# px at the registration's resolution); a size a control cannot reach is taken as far as its range goes.
+REGIONS = [
+    ("jaw", [(r"jaw|^chin$|chin(?!.*(tip|end))|mandible", (0, -1), "rot")]),
+    ("lips", [(r"corner|lip", ("out", 1), "any")]),
+    ("lids", [(r"lid|blink", (0, -1), "any")]),
+    ("brows", [(r"brow", (0, 1), "any")]),
+    ("cheeks", [(r"cheek|zygo|masseter", (0, 1), "any")]),
+    ("eyes", [(r"eye(?!.*(lid|brow|lash|blink))", (1, 0), "rot")]),
+]
+SIZES_PX = {"subtle": 1.5, "medium": 4.0, "large": 8.0}
 
 
 @dataclass
@@ -151,8 +164,9 @@ def probe(reg_dir: Path, space, cache: Path) -> dict:
     return out
 
 
-def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac: float, channels: str, side) -> bool:
-    """Apply one recipe term to u in place; True if some control matched and moved the wanted way."""
+def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac, channels: str, side) -> bool:
+    """Apply one recipe term to u in place; True if some control matched and moved the wanted way. `frac`: the
+    share of the way to the channel's range end, or a function of the motion (px) that the end gives."""
     hit = False
     for c, name in enumerate(space.names):
         info = probes[name]
@@ -171,7 +185,8 @@ def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac: float
                 best, best_s = (a, end), s
         if best is not None:
             a, end = best
-            u[c, a] = space.u_neutral[c, a] + frac * (end - space.u_neutral[c, a])
+            f = frac(float(np.linalg.norm(info["moves"][best]))) if callable(frac) else frac
+            u[c, a] = space.u_neutral[c, a] + f * (end - space.u_neutral[c, a])
             hit = True
     return hit
 
@@ -183,6 +198,19 @@ def hand_gts(space, probes: dict) -> list[GT]:
         u = space.neutral()
         if any([_term(space, u, probes, *t) for t in terms]):
             out.append(GT(name, "hand", space.to_pose(u), u))
+    return out
+
+
+def region_gts(space, probes: dict) -> list[GT]:
+    """Set "region": REGIONS x SIZES_PX the rig can make (`jaw-subtle`, ...): every control of the region moves
+    its best channel for the region's direction so that what it moves travels about the size in pixels."""
+    out = []
+    for region, terms in REGIONS:
+        for size, px in SIZES_PX.items():
+            u = space.neutral()
+            reach = lambda motion, px=px: min(1.0, px / max(motion, 1e-6))  # noqa: E731 - linear in the channel
+            if any([_term(space, u, probes, rx, d, reach, ch, None) for rx, d, ch in terms]):
+                out.append(GT(f"{region}-{size}", "region", space.to_pose(u), u))
     return out
 
 
@@ -223,7 +251,8 @@ def vrm_gts(rig: Path, reg) -> list[GT]:
 def ground_truths(name: str, reg_dir: Path, reg, space, n_random: int, seed: int, cache: Path,
                   expressions: list[str] | None = None) -> list[GT]:
     """Random, hand-made and (VRM) shape-key GTs of one rig; `expressions` keeps only those names (+ randoms)."""
-    gts = hand_gts(space, probe(reg_dir, space, cache)) + vrm_gts(RIGS[name], reg)
+    probes = probe(reg_dir, space, cache)
+    gts = hand_gts(space, probes) + region_gts(space, probes) + vrm_gts(RIGS[name], reg)
     if expressions is not None:
         gts = [g for g in gts if g.name in expressions]
     return random_gts(space, n_random, seed) + gts + [GT("neutral", "neutral", Pose(), space.neutral())]

@@ -7,13 +7,16 @@
 Rigs: the sample rig and every rig of rigs/ (README there). Variants (rigfit_renderer.variants, made once under
 WORK/rigs): `base` (the file as it is) and each variant of VARIANTS that applies to the rig (`no_textures` only
 where it has image textures, `jaw_children` only where a bone is named like a jaw). Per rig x variant: the
-registration, ground truths and targets of bench/targets.py, and the fits of bench/fit.py (one embedded pool)
-with the rig's default method (`flow` when the registration's rig model is exact, else `approximator`) and the
-`neutral` pseudo-method, from the neutral pose, with the default budget of bench/fit.py; head motion on, as
-`rigfit fit`'s defaults. Rows go to --out (JSONL, resumable, bench/fit.py's format; rig names are
-`rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and worst, the share of frames worse than
-neutral (ratio2d > 1), the drift of the neutral frame (mean px at face vertices: what a fit
-adds to a frame with no expression), s/frame; a variant whose registration fails is a row with its one-line error.
+registration, ground truths and targets of bench/targets.py (base: every set but uniform random poses, which
+--random adds: hand-made expressions, one region at a time at three sizes, VRM presets, the neutral frame; kinds
+clean, degraded, warped; a variant: the medium-size region GTs and the neutral frame, clean and degraded), and
+the fits of bench/fit.py (one embedded pool) with the rig's default method (`flow` when the registration's rig
+model is exact, else `approximator`) and the `neutral` pseudo-method, from the neutral pose, with the default
+budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults. Rows go to --out (JSONL, resumable,
+bench/fit.py's format; rig names are `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and
+worst, the share of frames worse than neutral (ratio2d > 1), the mean ratio2d of the medium region GTs (what
+base and variants share), the drift of the neutral frame (mean px at face vertices: what a fit adds to a frame
+with no expression), s/frame; a variant whose registration fails is a row with its one-line error.
 --quick (CI smoke): the sample rig, variants base and units:0.1, clean targets, 2 expressions + 1 random.
 """
 from __future__ import annotations
@@ -67,8 +70,8 @@ def default_method(reg_dir: Path) -> str:
 
 
 def summary(rows: list[dict], errors: dict[str, str]) -> str:
-    head = ["rig", "variant", "method", "kind", "n", "r2d_mean", "r2d_worst", "worse_than_neutral", "neutral_drift_px",
-            "s/frame"]
+    head = ["rig", "variant", "method", "kind", "n", "r2d_mean", "r2d_worst", "worse_than_neutral", "r2d_medium",
+            "neutral_drift_px", "s/frame"]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         if r["method"] != "neutral" and "error" not in r:
@@ -78,12 +81,14 @@ def summary(rows: list[dict], errors: dict[str, str]) -> str:
     for (rig, variant, method, kind), rs in sorted(groups.items()):
         r2 = np.array([r["ratio2d"] for r in rs if r.get("ratio2d") is not None])
         drift = [r["abs2d_px"] for r in rs if r["expression"] == "neutral"]
+        medium = [r["ratio2d"] for r in rs if r["expression"].endswith("-medium") and r.get("ratio2d") is not None]
         lines.append([rig, variant, method, kind, str(len(r2)), f"{r2.mean():.3f}" if len(r2) else "-",
                       f"{r2.max():.3f}" if len(r2) else "-", f"{(r2 > 1).mean():.0%}" if len(r2) else "-",
-                      f"{drift[0]:.2f}" if drift else "-", f"{np.mean([r['seconds'] for r in rs]):.2f}"])
+                      f"{np.mean(medium):.3f}" if medium else "-", f"{drift[0]:.2f}" if drift else "-",
+                      f"{np.mean([r['seconds'] for r in rs]):.2f}"])
     for name, err in sorted(errors.items()):
         rig, _, variant = name.partition("/")
-        lines.append([rig, variant, "-", "-", "0", "-", "-", "-", "-", f"FAILED: {err[:120]}"])
+        lines.append([rig, variant, "-", "-", "0", "-", "-", "-", "-", "-", f"FAILED: {err[:120]}"])
     widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
     fmt = lambda cells: "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, lines)])
@@ -102,7 +107,7 @@ def main(argv=None) -> int:
     rigs = (a.rigs or ("sample" if a.quick else ",".join(BASE_RIGS))).split(",")
     variants = (a.variants or ("base,units:0.1" if a.quick else ",".join(VARIANTS))).split(",")
     kinds = a.kinds or ("clean" if a.quick else "clean,degraded,warped")
-    n_random = a.random if a.random is not None else (1 if a.quick else 4)
+    n_random = a.random if a.random is not None else (1 if a.quick else 0)
     out = a.out or a.work / "fit.jsonl"
     for bad in [r for r in rigs if r not in BASE_RIGS] + [v for v in variants if v.partition(":")[0] not in
                                                           {x.partition(":")[0] for x in VARIANTS}]:
@@ -120,8 +125,13 @@ def main(argv=None) -> int:
             except (RuntimeError, subprocess.TimeoutExpired) as e:
                 errors[name] = str(e).splitlines()[-1] if str(e) else type(e).__name__
                 continue
-            argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--kinds", kinds, "--random", str(n_random),
-                        "--head-motion", "--out", str(out), "--work", str(a.work)]
+            argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--random", str(n_random), "--head-motion",
+                        "--out", str(out), "--work", str(a.work)]
+            if variant == "base" or a.quick:
+                argv_fit += ["--kinds", kinds]
+            else:  # a variant: the medium region GTs and the neutral frame, clean and degraded (compared with base)
+                argv_fit += ["--kinds", ",".join(k for k in kinds.split(",") if k != "warped") or kinds,
+                             "--expressions", ",".join(f"{r}-medium" for r, _ in targets.REGIONS)]
             if a.quick:
                 argv_fit.append("--quick")
             try:

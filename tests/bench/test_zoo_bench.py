@@ -15,7 +15,7 @@ def test_quick_zoo_prints_one_row_per_variant(tmp_path):
     table = proc.stdout.split("## rig zoo")[1]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines() if line.startswith("| sample")]
     assert {r[1] for r in rows} == {"base", "units:0.1"}, table
-    for rig, variant, method, kind, n, mean, worst, worse, drift, s_frame in rows:
+    for rig, variant, method, kind, n, mean, worst, worse, medium, drift, s_frame in rows:
         assert method == "flow" and kind == "clean" and int(n) == 3
         assert 0 <= float(mean) <= float(worst) and worse.endswith("%") and float(s_frame) > 0
         assert float(drift) >= 0  # the neutral GT was fitted too
