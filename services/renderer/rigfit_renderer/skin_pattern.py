@@ -1,12 +1,8 @@
-"""A faint skin pattern for untextured rigs: motion that optical flow can see (issue 6, item 3).
+"""A faint skin pattern for untextured rigs: motion that optical flow can see.
 
 An untextured rig renders as flat material colours under studio light: its skin has no detail for dense
-flow to follow. Measured on the sample rig (12 dev targets: 6 random poses, 6 hand expressions; flow's
-defaults, no head motion): DIS flow's endpoint error at the moving face vertices falls from 70% to 56% of
-their motion, and the fit's ratio2d from 0.62 / 0.56 to 0.43 / 0.51 (random / hand) on clean targets,
-0.65 / 1.01 to 0.46 / 0.75 on degraded and 0.65 / 1.08 to 0.45 / 0.86 on warped ones. Registration
-therefore bakes a colour attribute into `scene.blend` for rigs without image textures, and records it in
-registration.json `render`:
+flow to follow (measured gains: docs/fitting.md, "skin pattern"). Registration therefore bakes a colour
+attribute into `scene.blend` for rigs without image textures, and records it in registration.json `render`:
 
     "color_type": "VERTEX",
     "skin_pattern": {"attribute": "rigfit_skin", "amplitude": 0.25, "wavelength": 0.1, "seed": 0}

@@ -1,5 +1,5 @@
 """`rigfit prepare REG_DIR [--renders N] [--seconds S] [--workers N | --broker ADDR]`: the per-rig preparation
-of the fast fit (issue 6 item 5). Trains the start encoder (rigfit_trainer.start_encoder) on renders of random
+of the fast fit. Trains the start encoder (rigfit_trainer.start_encoder) on renders of random
 poses through the embedded pool or an existing one and writes REG_DIR/start_encoder.pt; `rigfit fit` and the
 gateway's trainers then use it by themselves (its prediction for each frame is a candidate start). Prints a
 JSON summary (renders, seconds of rendering and training, held-out loss). Needs a registration folder: the

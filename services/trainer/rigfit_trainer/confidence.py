@@ -9,9 +9,7 @@ inside the FACE BOX: the bounding box of the neutral render's non-background pix
 colour), padded by 10%. NCC ignores a global gain and offset (a deepfake's colour damage), so:
 
 - `no_face`: the target's NCC with the NEUTRAL render is below NO_FACE_NCC, or the target is flat inside the
-  box (std < FLAT_STD gray levels). Measured (var/dev, 2026-12-15) on the bench's targets of the three rigs:
-  clean / degraded / warped targets of real expressions 0.865..0.99; another rig's neutral frame 0.61..0.73;
-  uniform noise ~0.05, blurred noise 0.13..0.22, a blank frame 0 (flat). The threshold 0.5 separates them.
+  box (std < FLAT_STD gray levels). The threshold's measured margins: docs/fitting.md, "confidence".
 - confidence = clip((NCC(fit render, target) - LOW) / (HIGH - LOW), 0, 1): a fit that explains the target
   reaches NCC ~0.97+ (1.0 on a clean target fitted exactly); `low_confidence` when confidence < 0.5 (NCC below
   the midpoint 0.8), e.g. another character's face fitted with this rig.

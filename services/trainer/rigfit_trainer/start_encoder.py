@@ -1,5 +1,5 @@
 """An amortised start: a small CNN per rig, trained once on renders of random poses, that maps a target frame
-to a starting u in milliseconds (issue item 5).
+to a starting u in milliseconds.
 
     enc = prepare(reg_dir, space, render, renders=2000, seconds=60)   # writes reg_dir/start_encoder.pt
     enc = load(reg_dir, space)                                          # None: absent, stale or unreadable

@@ -1,12 +1,12 @@
 """Method "flow": dense optical flow to the target, a robust Gauss-Newton solve through the rig model with
-a 2D stabilisation of the head, render-in-the-loop refinement (issue 6, items 2-4).
+a 2D stabilisation of the head, render-in-the-loop refinement.
 
     Method(reg_dir=folder, passes=8).fit(target, space, render, budget, init=u0)
 
 Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true): the method
-receives only `space`, so the registration folder comes as the option `reg_dir` (fit.py / daemon.py pass it:
-`method_options.setdefault("reg_dir", str(folder))`). Without it, or for a rig whose model is not exact, the
-method refuses with ValueError (use "approximator").
+receives only `space`, so the registration folder comes as the option `reg_dir` (fit.method_for sets it from
+the registration; a job cannot). Without it, or for a rig whose model is not exact, the method refuses with
+ValueError (use "approximator").
 
 State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
 (p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
@@ -29,20 +29,12 @@ Each pass:
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
-   IRLS iterations on it); the next render measures what the linearisation missed. Tried and removed
-   (measured worse, session note of 2026-12-15): a photometric term through the rig model (sample clean
-   random / hand 0.65 / 1.02 against 0.62 / 0.64: it moves controls on textureless skin) and a group-sparsity
-   prior per control row (godette with its shape-key rows: no gain).
+   IRLS iterations on it); the next render measures what the linearisation missed.
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
-   that fraction ("converged"). `min_gain` trades accuracy for speed; measured at 0.02 (bench/fit.py
-   --method-options, bench/sequence.py --options, session note of 2026-12-15): independent frames without
-   head motion 0.52 -> 0.33 s/frame, ratio2d within +-0.03 but godette's shape-key presets 0.36 -> 0.52;
-   with head motion no faster (cold starts keep gaining), kaiju clean 0.22 -> 0.28; a video (warm starts)
-   0.56 -> 0.42 s/frame with every rig and kind within +-0.01: hence `warm_min_gain` 0.02, the min_gain of
-   a fit that starts away from neutral (a video's warm start, the start encoder's prediction). `passes` 3 on
-   a video: 0.30 s/frame, kaiju clean 0.026 -> 0.051, the rest within +-0.03.
+   that fraction ("converged"); `warm_min_gain` is the min_gain of a fit that starts away from neutral (a
+   video's warm start, the start encoder's prediction).
 
 `self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
 space (params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are
@@ -51,20 +43,12 @@ face vertices in the solve, where their flow constrains the head; face, rigid ve
 found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
 or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
 shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
-(30x the prior of the no-head joint case, so the head moves first). Without it a 2 px shift of the frame
-went into the jaw (the neck does not follow a head translation): the sample rig's damaged neutral frame
-drifted 0.59 px, 0.28 px with it; head-motion dev targets, degraded: kaiju 0.52 / 0.13 -> 0.36 / 0.08
-(random / hand), sample hand 0.29 -> 0.20, clean within the noise. Shape-key rows of the space (params.py)
+(30x the prior of the no-head joint case, so the head moves first). Shape-key rows of the space (params.py)
 are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
-Limits: flow on untextured skin is the accuracy limit (with the GT motion as flow, the same solve reaches
-ratio2d 0.06 on the sample rig; with DIS flow 0.6, 0.43 with the skin pattern that registration now bakes
-into untextured rigs: rigfit_renderer/skin_pattern.py); DIS underestimates motion (the projection of its
-flow on the true motion at moving vertices: 0.75 of it on kaiju, 0.5-0.6 on the sample rig, whatever its
-blur, patch stride or variational settings), so each pass recovers about half of what is left and rigs
-like kaiju need all 8 passes; point z-buffer visibility (sparse meshes can leak hidden
-vertices through gaps between cells).
+Why it is built this way, with the measurements behind each choice and what was tried and removed:
+docs/fitting.md ("flow").
 """
 
 from __future__ import annotations
