@@ -2,9 +2,8 @@
 
     run_trainer(store, pool, data, worker_id="host:pid", lease_s=30.0, stop=event)
 
-`store` is anything with the work-queue half of the job store (rigfit_api.store.Store; docs/gateway.md):
-claim(worker, lease_s) -> Claim | None, renew(claim, lease_s) -> bool, complete(claim, result, loss, seconds)
--> bool, fail(claim, error), release(claim). This package never imports rigfit_api: the CLI wires them.
+`store` is a `FrameQueue` (below: the work-queue half of the job store, which rigfit_api.store.Store is).
+This package never imports rigfit_api: the CLI wires them.
 `pool` is a rigfit_proto.client.RenderPool (or LocalPool's client) reaching the render workers; `data` the
 data directory that the claim's relative paths (frame_path, reg_path) point into.
 
@@ -29,6 +28,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -43,6 +43,39 @@ log = logging.getLogger("rigfit.trainer")
 
 RETRY_BACKOFF_S = 2.0
 MAX_RETRIES = 3  # unexpected errors on one frame before this trainer fails it (not an endless requeue loop)
+
+
+class FrameClaim(Protocol):
+    """What a trainer reads of one leased frame (paths relative to the data directory)."""
+
+    job_id: str
+    n: int
+    options: dict  # the job's options, as stored at upload
+    source: str  # the frame's name in the upload ("clip.mp4#12")
+    frame_path: str  # jobs/<job>/frames/<n>.png
+    reg_path: str  # rigs/<rig>/reg
+    prev_result: dict | None  # frame n-1's result when it is done (the warm start), else None
+
+
+@runtime_checkable
+class FrameQueue(Protocol):
+    """The work queue the trainer consumes. A lease is held by one worker at a time; every call but claim counts
+    only while the frame is still leased to that claim (False: the lease was lost, or the job cancelled)."""
+
+    def claim(self, worker: str, lease_s: float) -> FrameClaim | None:
+        """The next queued frame, leased to `worker` for lease_s seconds; None when there is none."""
+
+    def renew(self, claim: FrameClaim, lease_s: float) -> bool:
+        """Extend the lease (False: lost or cancelled: stop fitting)."""
+
+    def complete(self, claim: FrameClaim, result: dict, loss: float, seconds: float) -> bool:
+        """Write the frame's result, once, by the lease holder only."""
+
+    def fail(self, claim: FrameClaim, error: str) -> bool:
+        """End the frame as failed with a one-line reason."""
+
+    def release(self, claim: FrameClaim) -> bool:
+        """Give the frame back to the queue (another try, maybe elsewhere)."""
 
 
 class FrameFailed(RigfitError):
@@ -107,7 +140,7 @@ class _LeaseKeeper(threading.Thread):
 class Trainer:
     """One trainer's state: caches of registrations, pool rig handles and methods (per job options)."""
 
-    def __init__(self, store, pool, data: Path, worker_id: str, lease_s: float = 30.0):
+    def __init__(self, store: FrameQueue, pool, data: Path, worker_id: str, lease_s: float = 30.0):
         self.store, self.pool, self.data, self.worker_id, self.lease_s = store, pool, Path(data), worker_id, lease_s
         self._rigs: dict[str, _Rig] = {}
         self._retries: dict[tuple[str, int], int] = {}
@@ -212,7 +245,7 @@ class Trainer:
         return True
 
 
-def run_trainer(store, pool, data: Path, worker_id: str, lease_s: float, stop: threading.Event,
+def run_trainer(store: FrameQueue, pool, data: Path, worker_id: str, lease_s: float, stop: threading.Event,
                 idle_s: float = 0.5) -> Trainer:
     """Claim and fit frames until `stop` is set (module docstring); returns the Trainer (for its counters)."""
     trainer = Trainer(store, pool, data, worker_id, lease_s)
