@@ -236,6 +236,33 @@ def test_job_completes_with_json_and_fbx(stack, client, rig):
     assert len(r.content) > 1000 and r.content.startswith(b"Kaydara FBX Binary"), r.content[:40]
 
 
+def test_the_cli_fits_the_same_frames_to_the_same_poses(stack, client, rig, tmp_path):
+    """One frame path: `rigfit fit` on the job's registration and frames gives the job's poses (warm starts
+    included: frames 1 and 2 start from the frame before)."""
+    job_id = post_job(client, rig, 3)
+    assert events(client, job_id)[-1][1]["state"] == "completed"
+    served = check_animation(client, job_id, 3)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for _, (name, png, _mime) in frames(client, rig, 3):
+        (folder / name).write_bytes(png)
+    out = tmp_path / "cli.json"
+    proc = subprocess.run([str(RIGFIT), "fit", str(stack.data / "rigs" / rig["id"] / "reg"), str(folder),
+                           "--out", str(out), "--options", json.dumps(OPTIONS), "--workers", "1"],
+                          capture_output=True, text=True, timeout=JOB_S, env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    cli = json.loads(out.read_text())
+    f0, f1 = served["frames"][0]["bones"], served["frames"][1]["bones"]
+    assert any(not np.allclose(ch[k], f1[b][k], atol=1e-4) for b, ch in f0.items() for k in ch), \
+        "the shifted frame was fitted like the first: the comparison below would prove nothing"
+    for a, b in zip(served["frames"], cli["frames"], strict=True):
+        assert a["bones"].keys() == b["bones"].keys() and a["shape_keys"].keys() == b["shape_keys"].keys()
+        for bone, ch in a["bones"].items():
+            for key, v in ch.items():
+                assert np.allclose(v, b["bones"][bone][key], atol=1e-4), (a["source"], bone, key, v, b["bones"][bone][key])
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-3, abs=1e-6)
+
+
 def test_killed_trainer_is_restarted_and_the_job_completes(stack, client, rig):
     job_id = post_job(client, rig, 3)
     old = stack.child("trainer")
