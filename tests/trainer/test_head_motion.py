@@ -224,3 +224,32 @@ def test_default_fit_recovers_a_turned_head(registered):
     print(f"turned head + open jaw: head rotation error {head_err:.2f} deg, jaw {jaw_err:.2f} deg")
     assert head_err < 2.0 and jaw_err < 6.0
     assert "head" not in face_only["frames"][0]["bones"]
+
+
+def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered):
+    """The sample rig is a bust: no static vertex holds the frame. A damaged neutral frame shifted by (2, -3) px
+    must come back neutral (the shift is the frame's similarity), not as a turned head or an opened jaw."""
+    import cv2
+
+    from rigfit_trainer.fit import method_for
+    from rigfit_trainer.local_pool import LocalPool
+    from rigfit_trainer.methods.flow_setup import setup_for
+
+    folder = registered("sample")
+    reg = Registration.load(folder)
+    space = ControlSpace(reg, head=head_row(reg, folder))
+    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
+        rig = pool.add_rig(folder)
+        render = lambda us: pool.render(rig, space.to_poses(us))  # noqa: E731
+        (neutral,) = render([space.neutral()])
+        h, w = neutral.shape[:2]
+        shifted = cv2.warpAffine(neutral, np.float32([[1, 0, 2], [0, 1, -3]]), (w, h), borderMode=cv2.BORDER_REPLICATE)
+        noisy = np.clip(shifted + np.random.default_rng(0).normal(0, 3, shifted.shape), 0, 255).astype(np.uint8)
+        method = method_for("flow", {}, reg, folder)
+        res = method.fit(noisy, space, render, Budget(renders=40))
+    s = setup_for(str(folder), space)
+    rows = np.union1d(s.solve_rows(0.0), s.rigid)
+    drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - s.pixels(space.neutral()[None], rows)[0], axis=1)
+    print(f"shifted neutral: drift {drift.mean():.3f} px (max {drift.max():.2f}), similarity {method.similarity}")
+    assert drift.mean() < 0.3, drift.mean()
+    assert np.allclose(method.similarity[:2], (2, -3), atol=0.5), method.similarity

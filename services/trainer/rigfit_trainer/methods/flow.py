@@ -43,7 +43,9 @@ face vertices in the solve, where their flow constrains the head; face, rigid ve
 found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
 or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
 shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
-(30x the prior of the no-head joint case, so the head moves first). Shape-key rows of the space (params.py)
+(30x the prior of the no-head joint case, so the head moves first). Without static vertices a shift of the
+whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is taken as the
+frame's, not the head's or the face's: S starts there and its prior pulls toward it. Shape-key rows of the space (params.py)
 are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
@@ -86,6 +88,8 @@ DEFAULTS = {
     "stab_min_px": 0.5,  # px: a stabilisation that moves the face by less is noise (kept as it was)
     "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
     "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
+    "frame_agree": 0.6,  # share of the points whose flow agrees on one shift for it to be the frame's (0: off)
+    "frame_tol": 0.75,  # px: a point agrees with a shift when its flow is this close to it
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 def _normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
@@ -117,7 +121,7 @@ class Method:
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
         for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "warm_min_gain",
-                  "head_sim_prior"):
+                  "head_sim_prior", "frame_agree", "frame_tol"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -174,6 +178,7 @@ class Method:
 
         rows = s.solve_rows(o["face_tol"])
         idx, goal, mats = points(rows)
+        self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
         if o["similarity"] > 0 and len(anchor):
@@ -183,6 +188,17 @@ class Method:
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
                      "rigid": 0 if rigid is None else len(rigid[0])}
         return (idx, goal, mats), rigid
+
+    def _frame_shift(self) -> np.ndarray | None:
+        """The shift of the whole frame, when the flow at the solve points says so: (2,) px, the median flow,
+        if at least `frame_agree` of the points move within `frame_tol` px of it (a jaw or a smile moves a
+        minority; a turn of the head spreads the flow); else None."""
+        f, o = self._flow, self.options
+        if not o["frame_agree"] or len(f) < 20:
+            return None
+        t = np.median(f, axis=0)
+        agree = float(np.mean(np.linalg.norm(f - t, axis=1) <= o["frame_tol"]))
+        return t if agree >= o["frame_agree"] and np.linalg.norm(t) >= o["stab_min_px"] else None
 
     def _stabilise(self, s: FlowSetup, sim: np.ndarray, rigid) -> np.ndarray:
         """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
@@ -208,7 +224,8 @@ class Method:
         return x if change.max() >= float(self.options["stab_min_px"]) else sim
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
-               goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False,
+               sim0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity,
         on the rig model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the
@@ -222,7 +239,8 @@ class Method:
         sim_on = o["similarity"] > 0 and not fixed_sim
         ls = float(o["head_sim_prior"]) if s.has_head else 1e-4  # with a head row: the head moves first
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
-        sim_ref = np.zeros(4) if sim_on else sim.astype(np.float64)  # fixed: held where it is
+        # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
+        sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
         reg = np.concatenate([np.full(d, lam), lam_sim])
         # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
         sign = np.where(x < 0.5, 1.0, -1.0)
@@ -303,6 +321,7 @@ class Method:
             return view, pixel_loss(prepare(view), goal)
 
         cur, cur_sim = u0, sim0
+        frame = None  # the similarity of a whole-frame shift, once measured (frame_shift)
         cur_view, cur_loss = view_of(cur, cur_sim)
         tracker.offer(cur, cur_loss, cur_view)
         self.similarity = cur_sim
@@ -315,7 +334,11 @@ class Method:
                 if len(idx) < 3:
                     return tracker.result("converged")
                 stab = self._stabilise(s, cur_sim, rigid)
-                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None)
+                if rigid is None and s.has_head and frame is None and (t := self._frame_shift()) is not None:
+                    frame = cur_sim + np.array([t[0], t[1], 0.0, 0.0])  # the frame moved: not the head, not the face
+                    stab = frame
+                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
+                                           sim0=frame)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
