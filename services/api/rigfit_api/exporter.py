@@ -161,7 +161,7 @@ def export_file(settings: Settings, store: Store, job: Job, fmt: str) -> Path:
             if proc.returncode != 0 or not tmp_out.is_file():
                 log.info("export of job %s to %s failed: %s", job.id, fmt, proc.stderr[-2000:])
                 raise Unprocessable(f"export to {fmt} failed: "
-                                    f"{child_error(proc.stderr, f'exit {proc.returncode}')}", "export_failed")
+                                    f"{child_error(proc.stderr, f'exit {proc.returncode}', proc.returncode)}", "export_failed")
             os.replace(tmp_out, out)
         finally:
             shutil.rmtree(work, ignore_errors=True)

@@ -86,7 +86,8 @@ def _run_register(upload: Path, reg: Path, options: dict[str, str], timeout_s: f
             raise ApiError(503, "registrar_unavailable", f"cannot run {rigfit_executable()}: {e.strerror or e}") from None
     if proc.returncode != 0:
         log.info("rigfit register failed (exit %s): %s", proc.returncode, proc.stderr[-2000:])
-        raise Unprocessable(child_error(proc.stderr, f"registration failed (exit {proc.returncode})"), "rig_invalid")
+        fallback = "registration failed" if proc.returncode < 0 else f"registration failed (exit {proc.returncode})"
+        raise Unprocessable(child_error(proc.stderr, fallback, proc.returncode), "rig_invalid")
     try:
         Registration.load(reg)
         return json.loads((reg / "registration.json").read_text(encoding="utf-8"))

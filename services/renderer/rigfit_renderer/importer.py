@@ -19,7 +19,10 @@ from pathlib import Path
 
 import bpy
 
+from rigfit_proto.errors import untraced
+
 from .errors import RigImportError
+from .uri_guard import check_gltf_refs
 
 RIG_EXTENSIONS = (".blend", ".fbx", ".glb", ".gltf", ".vrm")
 SUPPORTED = RIG_EXTENSIONS + (".zip",)
@@ -134,10 +137,11 @@ def _run_import(path: Path, workdir: Path) -> None:
                 shutil.copyfile(path, glb)
                 path = glb
             result = bpy.ops.import_scene.gltf(filepath=str(path))
-    except RuntimeError as e:
-        msg = str(e).strip().splitlines()
-        detail = next((ln for ln in msg if ln.strip() and "Traceback" not in ln), "import failed")
-        raise RigImportError(f"Blender could not import {path.name}: {detail.strip()[:300]}") from None
+    except RuntimeError as e:  # the importer's own error, or a traceback of its Python: one line, no paths
+        detail = untraced(str(e)) or "import failed"
+        if detail.startswith("Error: "):
+            detail = detail[len("Error: "):]
+        raise RigImportError(f"Blender could not import {path.name}: {detail[:300]}") from None
     if "FINISHED" not in result:
         raise RigImportError(f"Blender could not import {path.name}: the importer gave up (corrupt file?)")
 
@@ -173,6 +177,7 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     digest = sha256_of(src)
     rig_file = safe_extract(src, workdir / "unzipped") if ext == ".zip" else src
     _sniff(rig_file)
+    check_gltf_refs(rig_file)  # before Blender follows a buffer or image URI out of the folder
     _run_import(rig_file, workdir)
 
     arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]

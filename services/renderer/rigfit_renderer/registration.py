@@ -20,6 +20,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from rigfit_proto.errors import scrub_paths, untraced
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import (
     Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, RigModelCheck, SearchSpace, ShapeKey,
@@ -114,6 +115,16 @@ def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> Impac
     return root
 
 
+def _pack_warning(error: str) -> str:
+    """The warning for textures that `file.pack_all` could not find: their file names, never their paths."""
+    missing = re.findall(r"source path '([^']*)' not found", error)
+    names = sorted({re.split(r"[\\/]", m)[-1] for m in missing if m})
+    if names:
+        more = f" and {len(names) - 10} more" if len(names) > 10 else ""
+        return f"textures not found, rendered without them: {', '.join(names[:10])}{more}"
+    return f"some textures could not be packed: {untraced(error)[:200]}"
+
+
 def _rig_model(out: Path, reg: Registration) -> None:
     """Export rig_model.npz from the loaded scene, check it against Blender, record it in registration.json."""
     from .rig_model_export import export_and_check
@@ -123,9 +134,10 @@ def _rig_model(out: Path, reg: Registration) -> None:
         reg.rig_model = export_and_check(out, reg)
     except Exception as e:  # noqa: BLE001 - the model is an optional accelerator: never fail a registration
         log.exception("rig model export failed")
-        reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=f"export failed: {e}"[:300])
+        reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=scrub_paths(f"export failed: {e}")[:300])
     if not reg.rig_model.exact:
         reg.warnings.append(f"rig model not exact (render-only fitting methods): {reg.rig_model.reason}")
+    reg.warnings = [scrub_paths(w) for w in reg.warnings]  # file names only: never where they lie here
     log.info("rig model: exact=%s max_error=%.3g m (%.2f s)", reg.rig_model.exact, reg.rig_model.max_error,
              time.perf_counter() - t0)
     reg.save(out)
@@ -260,7 +272,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         try:
             bpy.ops.file.pack_all()
         except RuntimeError as e:  # a missing texture: render without it rather than fail
-            reg.warnings.append(f"some textures could not be packed: {str(e).strip()[:200]}")
+            reg.warnings.append(_pack_warning(str(e)))
         bpy.ops.wm.save_as_mainfile(filepath=str(out / SCENE_FILE), check_existing=False, compress=False)
         reg.save(out)
 

@@ -36,7 +36,7 @@ def _registration(src: Path, stack: contextlib.ExitStack) -> Path:
     folder = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rigfit-fit-reg-")))
     proc = subprocess.run([_rigfit(), "register", str(src), "--out", str(folder)], capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RigfitError(child_error(proc.stderr, "registration failed"))
+        raise RigfitError(child_error(proc.stderr, "registration failed", proc.returncode))
     return folder
 
 
@@ -66,7 +66,7 @@ def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
         proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.export", str(reg_dir), str(anim), str(out)],
                               capture_output=True, text=True)
         if proc.returncode != 0:
-            msg = child_error(proc.stderr, "export failed")
+            msg = child_error(proc.stderr, "export failed", proc.returncode)
             raise RigfitError(f"export to {out.name} failed: {msg}")
 
 
