@@ -45,3 +45,22 @@ def test_default_method_depends_on_the_rig_model():
     assert resolve_method(None, {"rig_model": {"exact": False, "max_error": 0.08}}) == "approximator"
     assert resolve_method(None, {}) == "approximator"  # registered before rig models existed
     assert resolve_method("cmaes", exact) == "cmaes"
+
+
+@pytest.mark.parametrize("text, words", [
+    ("[" * 100_000 + "]" * 100_000, "deeper than"),
+    ('{"a":' * 100_000 + "1" + "}" * 100_000, "deeper than"),
+    ('{"method_options": {"x": ' + "[" * 40 + "]" * 40 + "}}", "deeper than"),
+    ('{"budget": {"renders": ' + "9" * 5000 + "}}", "too many digits"),
+    ('{"smoothing": NaN}', "NaN"),
+    ('{"expressiveness": -Infinity}', "Infinity"),
+])
+def test_hostile_json_is_a_bad_options_error(text, words):
+    """Deep nesting (RecursionError in json.loads) and huge integers (ValueError) are refusals, not crashes."""
+    with pytest.raises(OptionError) as e:
+        parse_options(text)
+    assert e.value.code == "bad_options" and words in e.value.message and "\n" not in e.value.message
+
+
+def test_moderate_nesting_in_method_options_is_fine():
+    assert parse_options('{"method_options": {"a": [[[1]]]}}').method_options == {"a": [[[1]]]}

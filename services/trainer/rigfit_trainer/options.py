@@ -26,6 +26,7 @@ METHODS = ("approximator", "cmaes", "autoencoder", "flow")
 DEFAULT_METHOD = "flow"  # for rigs with an exact rig model (registration.json rig_model.exact)
 FALLBACK_METHOD = "approximator"  # for the others
 DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
+MAX_DEPTH = 32  # nesting of the options JSON (method_options included); deeper is refused
 
 
 class OptionError(RigfitError):
@@ -64,16 +65,46 @@ class JobOptions(BaseModel):
         return Budget(self.budget.renders, self.budget.seconds, self.budget.iterations)
 
 
+def _constant(name: str):
+    raise ValueError(f"{name} is not a number options accept")
+
+
+def _depth_ok(value, limit: int = MAX_DEPTH) -> bool:
+    """True when `value` nests at most `limit` arrays/objects deep (walked without recursion)."""
+    stack = [(value, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, (dict, list)):
+            if depth > limit:
+                return False
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return True
+
+
+def _load_json(text: str):
+    """json.loads with the failures of hostile input as OptionError bad_options: syntax, nesting past MAX_DEPTH
+    (RecursionError in the decoder), integers past Python's digit limit, NaN/Infinity."""
+    try:
+        raw = json.loads(text, parse_constant=_constant)
+    except json.JSONDecodeError as e:
+        raise OptionError("bad_options", f"--options is not JSON: {e}") from None
+    except RecursionError:
+        raise OptionError("bad_options", f"--options nests deeper than {MAX_DEPTH} levels") from None
+    except ValueError as e:  # a number past the int digit limit (4300), NaN, Infinity
+        why = "a number has too many digits" if "digits" in str(e) else str(e).splitlines()[0][:100]
+        raise OptionError("bad_options", f"--options is not usable JSON: {why}") from None
+    if not _depth_ok(raw):
+        raise OptionError("bad_options", f"--options nests deeper than {MAX_DEPTH} levels")
+    return raw
+
+
 def parse_options(text: str | dict | None, method: str | None = None) -> JobOptions:
     """Options from JSON text or a dict (+ a --method flag, which wins). Raises OptionError."""
     raw: dict = {}
     if isinstance(text, dict):
         raw = dict(text)
     elif text:
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise OptionError("bad_options", f"--options is not JSON: {e}") from None
+        raw = _load_json(text)
         if not isinstance(raw, dict):
             raise OptionError("bad_options", "--options must be a JSON object")
     if method:
