@@ -35,6 +35,26 @@ from .pose import BoneChannels, Name, Number, Pose
 FORMAT = "rigfit.animation/1"
 Int = Annotated[int, Strict()]
 
+# What every export format holds (FBX, BVH, glTF and .blend all go through a Blender scene): scene frames run
+# 0..MAX_FRAME (Blender clamps frame_end there silently) and the scene rate is an integer 1..32767 with a
+# fractional base, so fps stays in MIN_FPS..MAX_FPS. Bounded where jobs come in (CLI and HTTP).
+MIN_FPS, MAX_FPS = 0.01, 1000.0
+MAX_FRAME = 1_048_574
+
+
+def timing_problem(fps: float | None, start_frame: int | None, frames: int = 1) -> str | None:
+    """Why `fps` / `start_frame` (for a take of `frames` frames) cannot be exported, or None. Either value may
+    be None (not given: not checked)."""
+    if fps is not None and not (math.isfinite(fps) and MIN_FPS <= fps <= MAX_FPS):
+        return f"fps {fps:g} is out of range: give {MIN_FPS:g} to {MAX_FPS:g} frames per second"
+    if start_frame is not None:
+        last = MAX_FRAME - max(frames, 1) + 1
+        if not 0 <= start_frame <= last:
+            shown = str(start_frame) if len(str(start_frame)) <= 24 else f"{str(start_frame)[:20]}..."
+            return (f"start frame {shown} is out of range: with {max(frames, 1)} frame(s) it must be 0 to {last} "
+                    f"(animations end by frame {MAX_FRAME}, Blender's last)")
+    return None
+
 
 def _finite_or_none(value: float | None, what: str) -> float | None:
     if value is not None and not math.isfinite(value):

@@ -15,11 +15,12 @@ import sys
 import tempfile
 from pathlib import Path
 
+from rigfit_proto.animation import timing_problem
 from rigfit_proto.errors import RigfitError, child_error
 from rigfit_proto.registration import FILENAME, Registration
 
 from .fit import FitOutcome, fit_frames
-from .frames import read_frames
+from .frames import FrameError, read_frames
 from .options import parse_options
 from .progress_bar import ProgressBar
 
@@ -70,6 +71,14 @@ def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
             raise RigfitError(f"export to {out.name} failed: {msg}")
 
 
+def _check_timing(fps, start_frame: int, frames: int, fps_what: str, start_what: str) -> None:
+    """RigfitError naming the flag when fps or the start frame cannot be exported (animation.timing_problem)."""
+    if fps is not None and (why := timing_problem(fps, None)):
+        raise RigfitError(f"{fps_what}: {why}")
+    if why := timing_problem(None, start_frame, frames):
+        raise RigfitError(f"{start_what}: {why}")
+
+
 def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None, options: str | None = None,
             workers: int = 2, broker: str | None = None, curve_dir: str | None = None, fps: float | None = None,
             start_frame: int = 0, preview: str | None = None) -> int:
@@ -79,11 +88,17 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
     opts = parse_options(options, method)
     if workers < 1:
         raise RigfitError("--workers must be at least 1")
+    _check_timing(fps, start_frame, 1, "--fps", "--start-frame")
     with contextlib.ExitStack() as stack:
         reg_dir = _registration(Path(rig), stack)
         reg = Registration.load(reg_dir)
         items, video_fps = read_frames(frames, reg.camera.resolution, reg.render.background)
         items = list(items)
+        if items and all(isinstance(i, FrameError) for i in items):  # nothing to fit: refuse before the pool
+            more = f" (and {len(items) - 1} more bad frame(s))" if len(items) > 1 else ""
+            raise RigfitError(f"{items[0].message}{more}")
+        _check_timing(video_fps or fps or 24.0, start_frame, len(items),
+                      "the frames' fps" if video_fps else "--fps", "--start-frame")
         pool = open_pool(stack, workers=workers, broker=broker, curve_dir=curve_dir)
         bar = ProgressBar(len(items), opts.to_budget().renders)
         try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
+from rigfit_proto.animation import MAX_FPS, MAX_FRAME, MIN_FPS
 from pydantic import BaseModel, Field
 
 JobState = Literal["queued", "running", "completed", "failed", "cancelled"]
@@ -60,8 +61,11 @@ class JobCreate(BaseModel):
 
     rig_id: str
     options: str | None = Field(None, description="job options as JSON (docs/contract.md, Job options)")
-    fps: float | None = Field(None, gt=0, description="frames per second (default: the video's, else 24)")
-    start_frame: int = Field(0, ge=0, description="scene frame of the first input frame")
+    fps: float | None = Field(None, ge=MIN_FPS, le=MAX_FPS,
+                              description=f"frames per second, {MIN_FPS:g} to {MAX_FPS:g} (default: the video's or "
+                                          "GIF's, else 24)")
+    start_frame: int = Field(0, ge=0, le=MAX_FRAME, description=f"scene frame of the first input frame; the last "
+                                                                 f"frame (start_frame + frames - 1) ends by {MAX_FRAME}")
 
 
 class JobPublic(BaseModel):

@@ -34,6 +34,7 @@ from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from rigfit_proto.animation import timing_problem
 from rigfit_proto.registration import Registration
 from rigfit_trainer.options import OptionError, parse_options, resolve_method
 
@@ -96,6 +97,14 @@ def _number_field(form, name: str, kind, minimum, exclusive: bool):
     return value
 
 
+def _check_timing(fps: float | None, start_frame: int, frames: int) -> None:
+    """422 naming the form field when fps or start_frame cannot be exported (rigfit_proto.animation bounds)."""
+    if fps is not None and (why := timing_problem(fps, None)):
+        raise Unprocessable(f"form field fps: {why}")
+    if why := timing_problem(None, start_frame, frames):
+        raise Unprocessable(f"form field start_frame: {why}")
+
+
 def _options(text: str | None, registration: dict) -> dict:
     try:
         opts = parse_options(text)
@@ -127,6 +136,9 @@ def _make_job(settings, store, owner: str, rig: Rig, frames: list[UploadFile], o
         staged = stage_frames(frames, work, folder / "frames", resolution=tuple(reg.camera.resolution),
                               background=tuple(reg.render.background), limits=limits,
                               budget=ByteBudget(settings.max_upload_bytes))
+        if fps is None and staged.fps is not None and (why := timing_problem(staged.fps, None)):
+            raise Unprocessable(f"the frames' own rate: {why}: send form field fps", "frames_invalid")
+        _check_timing(None, start_frame, len(staged.sources))
         write_job_info(folder, rig, settings.rigs_dir / rig.id / "reg", fps=fps or staged.fps or DEFAULT_FPS,
                        start_frame=start_frame, method=resolve_method(options.get("method"), reg))
         try:
@@ -174,6 +186,7 @@ async def create_job(request: Request, owner: OwnerDep, settings: SettingsDep, s
             raise Unprocessable("form field frames: must be files, not text", "frames_invalid")
         fps = _number_field(form, "fps", float, 0, exclusive=True)
         start_frame = _number_field(form, "start_frame", int, 0, exclusive=False) or 0
+        _check_timing(fps, start_frame, 1)
         rig = await run_in_threadpool(store.get_rig, owner, rig_id)
         if rig is None:
             raise NotFoundError(f"no rig {rig_id}", "rig_not_found")
