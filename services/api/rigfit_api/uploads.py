@@ -9,11 +9,11 @@ Contract:
   files, declared sizes over the unpack limit or with a compression ratio over `MAX_RATIO` (bombs); the actual
   bytes are counted while unpacking too. Only image entries are kept, in natural order of their names.
 - `stage_frames(uploads, work, out_dir, ...)` turns the `frames` files of POST /jobs (images, or one zip of
-  images, or one video) into `out_dir/<n>.png` (RGB at the registration's resolution, composited on its
-  background, via rigfit_trainer.frames.read_frames) and returns the source labels. Any bad frame fails the
-  whole request with a 4xx naming that frame (the caller deletes what was written). Every frame's header
-  size is checked against `max_image_pixels` before it is decoded (PNG, JPEG, BMP, WebP, TIFF; other files
-  and video streams by their decoded or declared size).
+  images, or one video or GIF) into `out_dir/<n>.png` (RGB at the registration's resolution, composited on
+  its background, via rigfit_trainer.frames.read_frames) and returns the source labels. Any bad frame fails
+  the whole request with a 4xx naming that frame (the caller deletes what was written). Every image's header
+  size is checked against `max_image_pixels` before it is decoded (rigfit_trainer.image_files.image_size,
+  Pillow: the same check `rigfit fit` makes); video streams by their declared size.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ import hashlib
 import lzma
 import re
 import stat
-import struct
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -30,7 +29,9 @@ from pathlib import Path
 
 from starlette.datastructures import UploadFile
 
-from rigfit_trainer.frames import IMAGE_EXT, VIDEO_EXT, FrameError, FramesError, natural_key, read_frames
+from rigfit_trainer import image_files
+from rigfit_trainer.frames import (IMAGE_EXT, SEQUENCE_EXT, VIDEO_EXT, FrameError, FramesError, natural_key,
+                                    read_frames)
 
 from .errors import PayloadTooLarge, Unprocessable, mb
 
@@ -118,28 +119,31 @@ def sniff(head: bytes) -> str | None:
         return ".mov" if head[8:10] == b"qt" else ".mp4"
     if head.startswith(b"\x1a\x45\xdf\xa3"):
         return ".mkv"
+    if head[:6] in (b"GIF87a", b"GIF89a"):
+        return ".gif"
     return None
 
 
 def kind_of(path: Path, filename: str) -> str:
-    """'image', 'video' or 'zip' from the name's suffix, else from the content; 422 frames_invalid if neither."""
+    """'image', 'video' (a video or a GIF: a sequence of frames) or 'zip' from the name's suffix, else from the
+    content; 422 frames_invalid if neither."""
     suffix = Path(filename).suffix.lower()
-    if suffix not in IMAGE_EXT | VIDEO_EXT | {".zip"}:
+    if suffix not in IMAGE_EXT | VIDEO_EXT | SEQUENCE_EXT | {".zip"}:
         with open(path, "rb") as f:
             suffix = sniff(f.read(16)) or suffix
     if suffix == ".zip":
         return "zip"
-    if suffix in VIDEO_EXT:
+    if suffix in VIDEO_EXT | SEQUENCE_EXT:
         return "video"
     if suffix in IMAGE_EXT:
         return "image"
     raise Unprocessable(f"{filename}: unknown frame type {suffix or '(none)'}: send images "
-                        f"({', '.join(sorted(IMAGE_EXT))}), one zip of images, or one video", "frames_invalid")
+                        f"({', '.join(sorted(IMAGE_EXT))}), one zip of images, one video or one GIF", "frames_invalid")
 
 
 def suffix_for(path: Path, filename: str, kind: str) -> str:
     suffix = Path(filename).suffix.lower()
-    ok = IMAGE_EXT if kind == "image" else VIDEO_EXT if kind == "video" else {".zip"}
+    ok = IMAGE_EXT if kind == "image" else VIDEO_EXT | SEQUENCE_EXT if kind == "video" else {".zip"}
     if suffix in ok:
         return suffix
     with open(path, "rb") as f:
@@ -149,96 +153,24 @@ def suffix_for(path: Path, filename: str, kind: str) -> str:
 # -- image headers -----------------------------------------------------------------------------------------------
 
 def image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from the file's header without decoding it; None when the format is not recognised
-    or the header is cut short."""
+    """(width, height) from the file's header without decoding it (Pillow, the check `rigfit fit` uses too);
+    None when the format is not recognised or the header is cut short."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(32)
-            if head.startswith(b"\x89PNG\r\n\x1a\n") and head[12:16] == b"IHDR":
-                return struct.unpack(">II", head[16:24])
-            if head.startswith(b"BM") and len(head) >= 26:
-                w, h = struct.unpack("<ii", head[18:26])
-                return abs(w), abs(h)
-            if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
-                return _webp_size(head + f.read(32))
-            if head[:4] in (b"II*\x00", b"MM\x00*"):
-                return _tiff_size(f, "<" if head[:2] == b"II" else ">")
-            if head.startswith(b"\xff\xd8"):
-                return _jpeg_size(f)
-    except (OSError, struct.error):
+        return image_files.image_size(path)
+    except image_files.ImageTooLarge:
         return None
-    return None
-
-
-def _webp_size(b: bytes) -> tuple[int, int] | None:
-    chunk = b[12:16]
-    if chunk == b"VP8X" and len(b) >= 30:
-        return 1 + int.from_bytes(b[24:27], "little"), 1 + int.from_bytes(b[27:30], "little")
-    if chunk == b"VP8L" and len(b) >= 25:
-        bits = int.from_bytes(b[21:25], "little")
-        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
-    if chunk == b"VP8 " and len(b) >= 30:
-        w, h = struct.unpack("<HH", b[26:30])
-        return w & 0x3FFF, h & 0x3FFF
-    return None
-
-
-def _jpeg_size(f) -> tuple[int, int] | None:
-    f.seek(2)
-    for _ in range(10_000):
-        byte = f.read(1)
-        while byte and byte != b"\xff":
-            byte = f.read(1)
-        while byte == b"\xff":
-            byte = f.read(1)
-        if not byte:
-            return None
-        marker = byte[0]
-        if marker in (0x01,) or 0xD0 <= marker <= 0xD9:
-            continue  # markers without a length
-        length_bytes = f.read(2)
-        if len(length_bytes) < 2:
-            return None
-        (length,) = struct.unpack(">H", length_bytes)
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            data = f.read(5)
-            if len(data) < 5:
-                return None
-            h, w = struct.unpack(">HH", data[1:5])
-            return w, h
-        f.seek(length - 2, 1)
-    return None
-
-
-def _tiff_size(f, endian: str) -> tuple[int, int] | None:
-    f.seek(4)
-    (ifd,) = struct.unpack(endian + "I", f.read(4))
-    f.seek(ifd)
-    (count,) = struct.unpack(endian + "H", f.read(2))
-    got: dict[int, int] = {}
-    for _ in range(min(count, 1000)):
-        entry = f.read(12)
-        if len(entry) < 12:
-            break
-        tag, typ, _n = struct.unpack(endian + "HHI", entry[:8])
-        if tag in (256, 257):
-            got[tag] = struct.unpack(endian + ("H" if typ == 3 else "I"), entry[8:10] if typ == 3 else entry[8:12])[0]
-    if 256 in got and 257 in got:
-        return got[256], got[257]
-    return None
 
 
 def check_pixels(path: Path, label: str, max_pixels: int) -> None:
-    """422 image_too_large when the image at `path` has more than `max_pixels` pixels. Reads only the header
-    of known formats; decodes files whose header it cannot read (OpenCV's own pixel limit bounds that)."""
-    size = image_size(path)
+    """422 image_too_large when the image at `path` has more than `max_pixels` pixels, from its header alone.
+    A file Pillow cannot identify is left to read_frames, which names it."""
+    try:
+        size = image_files.image_size(path)
+    except image_files.ImageTooLarge as e:
+        raise Unprocessable(f"{label}: {e}, more than the limit of {max_pixels} pixels (max_image_pixels)",
+                            "image_too_large") from None
     if size is None:
-        import cv2
-
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.stat().st_size else None
-        if img is None:
-            return  # read_frames names the unreadable frame
-        size = (img.shape[1], img.shape[0])
+        return
     w, h = size
     if w * h > max_pixels:
         raise Unprocessable(f"{label}: {w}x{h} pixels is more than the limit of {max_pixels} pixels "
@@ -403,6 +335,9 @@ def _stage_images(images: list[tuple[str, Path]], out_dir: Path, resolution, bac
 def _video_probe(path: Path, label: str, limits: FrameLimits) -> None:
     import av
 
+    if path.suffix.lower() in SEQUENCE_EXT:  # a GIF: its header, through the check every image gets
+        check_pixels(path, label, limits.max_image_pixels)
+        return
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:

@@ -1,9 +1,12 @@
-"""Target frames in: image files, folders of images (natural sort) or one video (PyAV).
+"""Target frames in: image files, folders of images (natural sort), one video (PyAV) or one GIF (Pillow).
 
 Contract (docs/contract.md, command line): frames of the registration's aspect ratio are resampled to its
 resolution; RGBA is composited on the registration's background; grayscale is expanded; any other aspect
 ratio is an error. Each frame comes out as (source label, (H, W, 3) uint8 RGB) or as a FrameError for that
-frame alone, so one bad frame does not lose the others.
+frame alone, so one bad frame does not lose the others. Every image's header size is checked before it is
+decoded (image_files.image_size: a decompression bomb never reaches a decoder); a photo's EXIF orientation
+is applied (the frame as viewers show it). A GIF is a sequence like a video: every frame (`name.gif#n`), its
+fps from the frames' durations (image_files.gif_fps).
 """
 
 from __future__ import annotations
@@ -17,8 +20,11 @@ import numpy as np
 
 from rigfit_proto.errors import RigfitError
 
+from . import image_files
+
 IMAGE_EXT = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_EXT = {".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v"}
+SEQUENCE_EXT = {".gif"}  # animated images: read as a sequence of frames, like a video
 MIN_SIDE, MAX_SIDE = 32, 4096
 ASPECT_TOL = 0.01
 
@@ -50,14 +56,14 @@ def expand(paths: list[str]) -> tuple[list[Path], Path | None]:
             images += found
         elif not p.exists():
             raise FramesError(f"{p} does not exist")
-        elif p.suffix.lower() in VIDEO_EXT:
+        elif p.suffix.lower() in VIDEO_EXT | SEQUENCE_EXT:
             if video is not None or len(paths) > 1:
                 raise FramesError("give one video, or image files/folders, not both")
             video = p
         elif p.suffix.lower() in IMAGE_EXT:
             images.append(p)
         else:
-            raise FramesError(f"{p.name}: unknown frame type {p.suffix or '(none)'}: give images or one video")
+            raise FramesError(f"{p.name}: unknown frame type {p.suffix or '(none)'}: give images, one video or one GIF")
     if not images and video is None:
         raise FramesError("no frames given")
     return images, video
@@ -93,26 +99,79 @@ def read_frames(paths: list[str], resolution: tuple[int, int], background=(0.0, 
                 ) -> tuple[Iterator[tuple[str, np.ndarray] | FrameError], float | None]:
     """(iterator of frames in order, the video's fps or None). Per-frame problems come as FrameError."""
     images, video = expand(paths)
+    if video is not None and video.suffix.lower() in SEQUENCE_EXT:
+        return _gif(video, resolution, background), image_files.gif_fps(video)
     if video is not None:
         return _video(video, resolution, background), _video_fps(video)
     return _images(images, resolution, background), None
 
 
-def _images(files, resolution, background):
+def size_problem(path: Path) -> str | None:
+    """Why the image at `path` must not be decoded, from its header alone (None: fine, or format unknown)."""
+    try:
+        size = image_files.image_size(path)
+    except image_files.ImageTooLarge as e:
+        return f"{e}: frames must be {MIN_SIDE} to {MAX_SIDE} pixels a side"
+    if size is None:
+        return None
+    w, h = size
+    if min(w, h) < MIN_SIDE or max(w, h) > MAX_SIDE:
+        return f"{w}x{h} pixels: frames must be {MIN_SIDE} to {MAX_SIDE} pixels a side"
+    return None
+
+
+def _decode(f: Path) -> np.ndarray | None:
+    """RGB(A) pixels of one still image, turned as its EXIF orientation says; None if unreadable."""
     import cv2
 
-    for f in files:
-        data = np.fromfile(str(f), np.uint8)
+    if image_files.orientation(f) != 1:
+        try:
+            return image_files.decode_oriented(f)
+        except ValueError:
+            return None
+    data = np.fromfile(str(f), np.uint8)
+    try:
         img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    except cv2.error:  # OpenCV's own limits (pixels, corrupt streams)
+        return None
+    if img is not None and img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return img
+
+
+def _images(files, resolution, background):
+    for f in files:
+        problem = size_problem(f)
+        if problem:
+            yield FrameError(f.name, f"{f.name}: {problem}")
+            continue
+        img = _decode(f)
         if img is None:
             yield FrameError(f.name, f"{f.name} is not a readable image")
             continue
-        if img.ndim == 3:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
         try:
             yield f.name, conform(img, resolution, background)
         except ValueError as e:
             yield FrameError(f.name, f"{f.name}: {e}")
+
+
+def _gif(path: Path, resolution, background):
+    problem = size_problem(path)
+    if problem:
+        raise FramesError(f"{path.name}: {problem}")
+    count = 0
+    try:
+        for rgba in image_files.gif_frames(path):
+            label = f"{path.name}#{count}"
+            count += 1
+            try:
+                yield label, conform(rgba, resolution, background)
+            except ValueError as e:
+                yield FrameError(label, f"{label}: {e}")
+    except ValueError as e:  # a damaged file: the frames before the damage stay
+        if count == 0:
+            raise FramesError(f"{path.name} is not a readable GIF") from None
+        yield FrameError(f"{path.name}#{count}", f"{path.name}: {e} at frame {count}")
 
 
 def _video_fps(path: Path) -> float | None:
