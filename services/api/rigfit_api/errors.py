@@ -6,8 +6,9 @@ CONTRACT.md (HTTP): errors are JSON `{"error": {"code": "...", "message": "what 
   the gateway builds error responses.
 - `install_handlers(app)` maps: ApiError -> its status/code; RequestValidationError -> 422 `invalid_request`
   naming the wrong field(s); starlette's HTTPException (404 unknown route, 405 wrong method, 400 malformed
-  multipart) -> that status; any other exception -> 500 `internal_error` (logged with an incident id; the
-  body never carries a traceback).
+  multipart) -> that status; a client that hangs up mid-request (starlette's ClientDisconnect) -> one INFO
+  log line, no traceback (the answer reaches nobody); any other exception -> 500 `internal_error` (logged
+  with an incident id; the body never carries a traceback).
 - `BodySizeLimit` (ASGI middleware) refuses request bodies over a byte limit with 413 `upload_too_large`:
   at once when Content-Length says so, else as soon as the streamed body passes the limit.
 """
@@ -22,6 +23,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 log = logging.getLogger("rigfit_api")
 
@@ -142,6 +144,11 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResp
     return error_response(status, code, message, dict(exc.headers) if exc.headers else None)
 
 
+async def _disconnected(request: Request, _exc: ClientDisconnect) -> JSONResponse:
+    log.info("client disconnected during %s %s: request dropped", request.method, request.url.path)
+    return error_response(400, "client_disconnected", "the client closed the connection before the request ended")
+
+
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     incident = uuid.uuid4().hex[:12]
     log.error("internal error %s on %s %s", incident, request.method, request.url.path,
@@ -155,6 +162,7 @@ def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(ClientDisconnect, _disconnected)
     app.add_exception_handler(Exception, _unexpected)
 
 
