@@ -146,6 +146,37 @@ def _run_import(path: Path, workdir: Path) -> None:
         raise RigImportError(f"Blender could not import {path.name}: the importer gave up (corrupt file?)")
 
 
+def _outside(path: str, folder: Path) -> bool:
+    try:
+        target = Path(path).resolve()
+    except (OSError, RuntimeError, ValueError):
+        return True
+    return target != folder and folder not in target.parents
+
+
+def fence_external_files(folder: Path) -> list[str]:
+    """Keep Blender from reading files outside the rig's folder after an import: a linked library there is
+    refused (RigImportError); an image whose file lies there (an FBX or .blend texture by absolute path) becomes
+    a blank generated image before anything loads its pixels. Returns the warnings (file names only)."""
+    folder = folder.resolve()
+    for lib in bpy.data.libraries:
+        if _outside(bpy.path.abspath(lib.filepath), folder):
+            name = Path(lib.filepath.replace("\\", "/")).name or lib.name
+            raise RigImportError(f"the rig links the library {name!r} from outside its folder: refused; "
+                                 "make the library local (File > External Data) or send the folder as a .zip")
+    fenced = []
+    for img in bpy.data.images:
+        if img.source not in ("FILE", "SEQUENCE", "MOVIE", "TILED") or img.packed_file is not None or not img.filepath:
+            continue
+        if _outside(bpy.path.abspath(img.filepath, library=img.library), folder):
+            fenced.append(Path(img.filepath.replace("\\", "/")).name or img.name)
+            img.source = "GENERATED"
+    if not fenced:
+        return []
+    names = ", ".join(sorted(set(fenced))[:10])
+    return [f"textures outside the rig's folder were not read: {names} (send them beside the rig, in a .zip)"]
+
+
 def _deformed_vertices(arm: bpy.types.Object) -> tuple[list[str], int]:
     meshes = [o for o in bpy.data.objects if o.type == "MESH" and any(
         m.type == "ARMATURE" and m.object == arm for m in o.modifiers)]
@@ -179,6 +210,7 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     _sniff(rig_file)
     check_gltf_refs(rig_file)  # before Blender follows a buffer or image URI out of the folder
     _run_import(rig_file, workdir)
+    fenced = fence_external_files(rig_file.parent)
 
     arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
     if not arms:
@@ -194,7 +226,7 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     if nverts == 0:
         raise RigImportError(f"armature {arm.name!r} in {src.name} deforms no mesh (no mesh has an Armature "
                              "modifier on it): rigfit needs a skinned character")
-    warnings = []
+    warnings = list(fenced)
     if len(arms) > 1:
         warnings.append(f"{len(arms)} armatures found; using {arm.name!r} (deforms {nverts} vertices); "
                         "pass --armature NAME to choose another")
