@@ -49,7 +49,7 @@ def env(tmp_path_factory, sample_rig_blend):
     run_python([FIXTURES / "make_hostile_inputs.py", "--out", root / "corpus", "--blender"], timeout=240)
     files |= {p.name: p for p in (root / "corpus" / "rigs").iterdir()}
     return {"client": client, "key": key, "rig": rig, "reg": reg, "data": data, "files": files,
-            "roots": server_roots(root, data)}
+            "outside": root / "corpus" / "outside", "roots": server_roots(root, data)}
 
 
 def H(env) -> dict:
@@ -98,25 +98,38 @@ def test_rig_refused_by_the_cli(case, env, tmp_path):
     assert not (run.out / "reg" / "registration.json").exists()
 
 
-def test_textures_by_absolute_path_are_not_read_and_named_by_file_name(env, tmp_path, healthy):
-    """abs_texture.fbx names outside/secret_texture.png by absolute path: it registers, the texture is not
-    packed into scene.blend, and the warning names the file, never a folder (both ways)."""
-    src = env["files"]["abs_texture.fbx"]
+def _register_both(env, src, tmp_path):
+    """POST /rigs and `rigfit register` of `src`: (registration warnings over HTTP, CLI warning lines, CLI reg)."""
     with open(src, "rb") as f:
         resp = env["client"].post(f"{API}/rigs", headers=H(env), files={"file": (src.name, f)})
     assert resp.status_code == 201, resp.text
-    warnings = resp.json()["registration"]["warnings"]
-    assert any("secret_texture.png" in w for w in warnings), warnings
-    assert_no_leak(json.dumps(warnings), env["roots"])
-    assert not any("/" in w.split("secret_texture.png")[0].rsplit(" ", 1)[-1] for w in warnings if "secret" in w)
     run = CliRun(tmp_path)
     proc = run.run("register", run.add(src), "--out", run.out / "reg")
     assert proc.returncode == 0, proc.stderr[-2000:]
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("rigfit: warning: ")]
-    assert any("secret_texture.png" in ln for ln in lines), proc.stderr[-2000:]
-    assert_no_leak("\n".join(lines), env["roots"] + [str(tmp_path)])
-    scene = (run.out / "reg" / "scene.blend").read_bytes()
-    assert b"\x89PNG" not in scene or b"secret_texture" not in scene.split(b"\x89PNG")[0][-4096:]
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert all(ln.startswith("rigfit: warning: ") for ln in lines), proc.stderr[-2000:]
+    assert_no_leak(resp.text + proc.stderr, env["roots"] + [str(tmp_path)])
+    return resp.json()["registration"]["warnings"], lines, run.out / "reg"
+
+
+@pytest.mark.parametrize("name", ["abs_texture.fbx", "abs_texture.blend"])
+def test_textures_outside_the_folder_are_not_read(name, env, tmp_path, healthy):
+    """The rig names outside/secret_texture.png by absolute path: it registers, the texture's bytes are in
+    neither scene.blend, and the warnings name the file, never a folder (both ways)."""
+    warnings, lines, reg = _register_both(env, env["files"][name], tmp_path)
+    for said in (warnings, lines):
+        assert any("secret_texture.png" in w for w in said), said
+    secret = (env["outside"] / "secret_texture.png").read_bytes()
+    rig_id = next(r["id"] for r in env["client"].get(f"{API}/rigs?limit=100", headers=H(env)).json()["items"]
+                  if r["filename"] == name)
+    for scene in (reg / "scene.blend", env["data"] / "rigs" / rig_id / "reg" / "scene.blend"):
+        assert secret not in scene.read_bytes(), f"{name}: the outside texture was packed into {scene.name}"
+
+
+def test_a_data_uri_buffer_is_fine(env, tmp_path, healthy):
+    warnings, _lines, reg = _register_both(env, env["files"]["uri_data.gltf"], tmp_path)
+    assert (reg / "registration.json").is_file()
+    assert not any("uri" in w.lower() for w in warnings), warnings
 
 
 def test_a_crashing_registration_child_is_one_line(env, tmp_path, monkeypatch, healthy):
