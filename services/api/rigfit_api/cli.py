@@ -220,6 +220,9 @@ def _run(args: argparse.Namespace) -> int:
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
 
+BLENDER_VERBS = {"register": "registration failed", "render": "rendering failed"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -231,6 +234,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.command in BLENDER_VERBS:  # Blender runs in a child: a crash in it is one line too
+        from .supervise import in_child
+
+        return in_child(lambda: _guarded(args), BLENDER_VERBS[args.command])
+    return _guarded(args)
+
+
+def _guarded(args: argparse.Namespace) -> int:
+    """_run(args) with the CLI's error boundary: typed errors become one line on stderr, exit 1."""
     try:
         return _run(args)
     except KeyboardInterrupt:
