@@ -61,6 +61,7 @@ FRAME_CASES = [
     Case("animated.gif", "frames", refuse=False),
     Case("exif_rotated.jpg", "frames", refuse=False),
     Case("growing.mkv", "frames", refuse=False),
+    Case("fast_rate.mp4", "frames", needles=("own rate", "1000"), code="frames_invalid"),
 ]
 FIELD_CASES = [
     Case("deep_array_options", "field", needles=("deeper than",), status=400, code="bad_options",

@@ -211,3 +211,15 @@ def test_flag_refused_by_the_cli(case, env, tmp_path):
     proc = run.run("fit", env["reg"], run.add(env["reg"] / "neutral.png"), "--out", run.out / "a.json",
                    *case.cli_args)
     assert_cli_refusal(proc, case.needles, env["roots"] + [str(tmp_path)])
+
+
+def test_a_video_rate_out_of_range_is_overridden_by_fps(env, tmp_path, healthy):
+    """fast_rate.mp4 runs at 2000 fps: refused alone (above), fitted at the fps given beside it."""
+    resp = post_job(env, env["files"]["fast_rate.mp4"], fps="25")
+    assert resp.status_code == 202, resp.text
+    assert json.loads((env["data"] / "jobs" / resp.json()["id"] / "job.json").read_text())["fps"] == 25.0
+    run = CliRun(tmp_path)
+    out = run.out / "anim.json"
+    proc = run.run("fit", env["reg"], run.add(env["files"]["fast_rate.mp4"]), "--out", out, "--fps", "25", *FIT_FAST)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert animation(out)["fps"] == 25.0 and len(animation(out)["frames"]) == 3

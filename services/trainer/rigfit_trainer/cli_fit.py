@@ -97,8 +97,10 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
         if items and all(isinstance(i, FrameError) for i in items):  # nothing to fit: refuse before the pool
             more = f" (and {len(items) - 1} more bad frame(s))" if len(items) > 1 else ""
             raise RigfitError(f"{items[0].message}{more}")
+        if video_fps and fps and timing_problem(video_fps, None):
+            video_fps = None  # the video's own rate cannot be exported: the --fps given instead
         _check_timing(video_fps or fps or 24.0, start_frame, len(items),
-                      "the frames' fps" if video_fps else "--fps", "--start-frame")
+                      "the frames' own rate (pass --fps)" if video_fps else "--fps", "--start-frame")
         pool = open_pool(stack, workers=workers, broker=broker, curve_dir=curve_dir)
         bar = ProgressBar(len(items), opts.to_budget().renders)
         try:
