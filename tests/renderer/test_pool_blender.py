@@ -17,8 +17,11 @@ from rigfit_proto.messages import RigRef
 from rigfit_proto.pose import BoneChannels, Pose
 
 
+HEARTBEAT_S = 0.5  # a real Blender worker on a loaded 2-core machine can miss 0.1 s beats between poses
+
+
 def real_worker(address: str, cache) -> subprocess.Popen:
-    return subprocess.Popen([str(rigfit_cli()), "renderer", "--connect", address, "--heartbeat", "0.1",
+    return subprocess.Popen([str(rigfit_cli()), "renderer", "--connect", address, "--heartbeat", str(HEARTBEAT_S),
                              "--cache", str(cache)], env=subprocess_env(), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
 
@@ -36,7 +39,7 @@ def stop(*procs) -> None:
 def test_worker_without_shared_disk_fetches_the_rig_once(registered, tmp_path):
     folder = registered("kaiju")
     neutral = cv2.imread(str(folder / "neutral.png"))[:, :, ::-1]
-    with running_broker() as broker, RenderPool(broker.address, timeout_s=30) as pool:
+    with running_broker(heartbeat_s=HEARTBEAT_S) as broker, RenderPool(broker.address, timeout_s=30) as pool:
         worker = real_worker(broker.address, tmp_path / "cache")
         try:
             wait_for(pool, workers=1)
@@ -64,7 +67,7 @@ def test_worker_without_shared_disk_fetches_the_rig_once(registered, tmp_path):
 def test_real_worker_sigkill_mid_batch(registered, tmp_path):
     folder = registered("kaiju")
     jaw = [Pose(bones={"Chin": BoneChannels(rotation_quaternion=(1.0, 0.002 * i, 0.0, 0.0))}) for i in range(256)]
-    with running_broker() as broker, RenderPool(broker.address, timeout_s=60) as watcher:
+    with running_broker(heartbeat_s=HEARTBEAT_S) as broker, RenderPool(broker.address, timeout_s=60) as watcher:
         workers = {}
         try:
             for name in ("a", "b"):

@@ -171,6 +171,7 @@ def fence_external_files(folder: Path) -> list[str]:
         if _outside(bpy.path.abspath(img.filepath, library=img.library), folder):
             fenced.append(Path(img.filepath.replace("\\", "/")).name or img.name)
             img.source = "GENERATED"
+            img["rigfit_fenced"] = True  # no pixels of its own: registration renders without it (textures.py)
     if not fenced:
         return []
     names = ", ".join(sorted(set(fenced))[:10])

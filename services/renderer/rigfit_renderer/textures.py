@@ -18,6 +18,8 @@ from rigfit_proto.registration import RenderSettings
 
 def _image_ok(img: bpy.types.Image) -> bool:
     """True when Blender has pixels for the image: packed, generated, or a file that exists."""
+    if img.get("rigfit_fenced"):  # a file outside the rig's folder, never read (importer.fence_external_files)
+        return False
     if img.packed_file is not None or img.source in ("GENERATED", "VIEWER"):
         return True
     path = bpy.path.abspath(img.filepath, library=img.library) if img.filepath else ""
@@ -45,7 +47,8 @@ def drop_missing_images(meshes: list[str]) -> list[str]:
     gone: set[str] = set()
     for node in list(_image_nodes(meshes)):
         if not _image_ok(node.image):
-            missing.add(_file_name(node.image))
+            if not node.image.get("rigfit_fenced"):  # those have their own warning already
+                missing.add(_file_name(node.image))
             gone.add(node.image.name)
             node.image = None
     for name in gone:  # nothing else shows them: out of the file, so packing does not trip over them
