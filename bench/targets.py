@@ -164,9 +164,11 @@ def probe(reg_dir: Path, space, cache: Path) -> dict:
     return out
 
 
-def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac, channels: str, side) -> bool:
+def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac, channels: str, side,
+          min_px: float = 0.0) -> bool:
     """Apply one recipe term to u in place; True if some control matched and moved the wanted way. `frac`: the
-    share of the way to the channel's range end, or a function of the motion (px) that the end gives."""
+    share of the way to the channel's range end, or a function of the motion (px) that the end gives; a channel
+    whose range end moves the image by less than `min_px` is not a candidate (its motion is mostly depth)."""
     hit = False
     for c, name in enumerate(space.names):
         info = probes[name]
@@ -177,7 +179,8 @@ def _term(space, u: np.ndarray, probes: dict, regex: str, direction, frac, chann
         want /= np.linalg.norm(want)
         best, best_s = None, 0.0
         for (a, end), d in info["moves"].items():
-            if (channels == "rot" and a < 3) or (channels == "loc" and a >= 3) or u[c, a] != space.u_neutral[c, a]:
+            if (channels == "rot" and a < 3) or (channels == "loc" and a >= 3) or u[c, a] != space.u_neutral[c, a] \
+                    or float(np.linalg.norm(d)) < min_px:
                 continue
             along = float(d @ want)
             s = along - 0.5 * float(np.linalg.norm(d - along * want))
@@ -203,13 +206,14 @@ def hand_gts(space, probes: dict) -> list[GT]:
 
 def region_gts(space, probes: dict) -> list[GT]:
     """Set "region": REGIONS x SIZES_PX the rig can make (`jaw-subtle`, ...): every control of the region moves
-    its best channel for the region's direction so that what it moves travels about the size in pixels."""
+    its best channel for the region's direction so that what it moves travels about the size in pixels (channels
+    that cannot move the image that far are passed over: a GT of depth motion measures nothing)."""
     out = []
     for region, terms in REGIONS:
         for size, px in SIZES_PX.items():
             u = space.neutral()
             reach = lambda motion, px=px: min(1.0, px / max(motion, 1e-6))  # noqa: E731 - linear in the channel
-            if any([_term(space, u, probes, rx, d, reach, ch, None) for rx, d, ch in terms]):
+            if any([_term(space, u, probes, rx, d, reach, ch, None, px) for rx, d, ch in terms]):
                 out.append(GT(f"{region}-{size}", "region", space.to_pose(u), u))
     return out
 
