@@ -45,7 +45,10 @@ or crop moving the whole frame: measured from the STATIC vertices (neither the f
 shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
 (30x the prior of the no-head joint case, so the head moves first). Without static vertices a shift of the
 whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is taken as the
-frame's, not the head's or the face's: S starts there and its prior pulls toward it. Shape-key rows of the space (params.py)
+frame's, not the head's or the face's: S starts there and its prior pulls toward it. When the first flow
+follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
+moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
+rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Shape-key rows of the space (params.py)
 are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
@@ -63,7 +66,8 @@ import numpy as np
 from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods.approximator import check_options, require_positive_int, start_point
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
-from rigfit_trainer.methods.flow_setup import FlowSetup, apply_similarity, sample_field, setup_for, visible
+from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
+                                                setup_for, visible)
 from rigfit_trainer.params import ControlSpace
 
 DEFAULTS = {
@@ -90,20 +94,9 @@ DEFAULTS = {
     "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
     "frame_agree": 0.6,  # share of the points whose flow agrees on one shift for it to be the frame's (0: off)
     "frame_tol": 0.75,  # px: a point agrees with a shift when its flow is this close to it
+    "prealign": 0.5,  # below this share of visible solve points with a usable flow: align the image first (0: off)
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
-def _normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
-    """uint8 gray, blurred, mean / std normalised over the whole frame (invariant to a global gain and offset,
-    the colour / brightness damage of a deepfake: background pixels shift with the face, so they count)."""
-    import cv2
-
-    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    if blur and blur > 0:
-        g = cv2.GaussianBlur(g, (0, 0), float(blur))
-    m, s = float(g.mean()), float(g.std())
-    return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
-
-
 class Method:
     """Dense flow + robust LM through the rig model + render-in-the-loop refinement (module docstring)."""
 
@@ -121,7 +114,7 @@ class Method:
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
         for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "warm_min_gain",
-                  "head_sim_prior", "frame_agree", "frame_tol"):
+                  "head_sim_prior", "frame_agree", "frame_tol", "prealign"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -143,8 +136,8 @@ class Method:
         px_all = apply_similarity(sim, q_all, s.centre)
         vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o["vis_cell"]),
                           o["vis_depth"] * s.face_height)
-        a = _normalised_gray(view, o["blur"])
-        b = _normalised_gray(target, o["blur"])
+        a = normalised_gray(view, o["blur"])
+        b = normalised_gray(target, o["blur"])
         dis = cv2.DISOpticalFlow_create(PRESETS[o["dis_preset"]])
         fwd = dis.calc(a, b, None)
         bwd = dis.calc(b, a, None) if o["fb_tol"] else None
@@ -310,29 +303,48 @@ class Method:
         u0 = start_point(space, init)
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
         min_gain = max(float(o["min_gain"]), float(o["warm_min_gain"]) if warm else 0.0)
-        sim0 = np.zeros(4)
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
+        best = {"loss": np.inf}
 
         def view_of(u, sim):  # (view image, its pixel loss): the render at u moved by the similarity
             (img,) = tracker.render([u])
             tracker.iterations += 1
             view = s.warp(img, sim)
-            return view, pixel_loss(prepare(view), goal)
+            loss = pixel_loss(prepare(view), goal)
+            tracker.offer(u, loss, view)
+            if loss < best["loss"]:  # the similarity of the best fit goes with it
+                best["loss"], self.similarity = loss, sim
+            return view, loss
 
+        self.similarity = np.zeros(4)
+        why, aligned = self._descend(s, target, tracker, view_of, u0, np.zeros(4), min_gain, align=True)
+        if aligned is not None and tracker.exhausted() is None:
+            # the flow followed little of the face: the motion may be too large for it. A second descent starts
+            # from the image aligned onto the target; the better of the two (by pixel loss) is the fit
+            why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False)[0]
+        return tracker.result(why)
+
+    def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
+                 sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
+        """Passes of flow + solve + render from (u0, sim0) (module docstring, steps 1-5). Returns why it stopped
+        and, when `align` and the first flow followed less than `prealign` of the visible solve points, the
+        similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent."""
+        o, space = self.options, s.space
         cur, cur_sim = u0, sim0
         frame = None  # the similarity of a whole-frame shift, once measured (frame_shift)
+        aligned = None
         cur_view, cur_loss = view_of(cur, cur_sim)
-        tracker.offer(cur, cur_loss, cur_view)
-        self.similarity = cur_sim
         pending = None  # a candidate to render (backtrack) instead of solving
-        for _ in range(int(o["passes"])):
+        for k in range(int(o["passes"])):
             if (why := tracker.exhausted()) is not None:
-                return tracker.result(why)
+                return why, aligned
             if pending is None:
                 (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
+                if align and k == 0 and o["prealign"] > 0 and len(idx) < o["prealign"] * max(self.last["visible"], 1):
+                    aligned = align_rigid(s, cur_view, target, float(o["blur"]))
                 if len(idx) < 3:
-                    return tracker.result("converged")
+                    return "converged", aligned
                 stab = self._stabilise(s, cur_sim, rigid)
                 if rigid is None and s.has_head and frame is None and (t := self._frame_shift()) is not None:
                     frame = cur_sim + np.array([t[0], t[1], 0.0, 0.0])  # the frame moved: not the head, not the face
@@ -343,23 +355,21 @@ class Method:
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
                 if moved < o["min_step"]:
-                    return tracker.result("converged")
+                    return "converged", aligned
             else:
                 (new, new_sim), pending = pending, None
             new_view, new_loss = view_of(new, new_sim)
             if new_loss < cur_loss:
                 gain = (cur_loss - new_loss) / max(cur_loss, 1e-12)
                 cur, cur_sim, cur_view, cur_loss = new, new_sim, new_view, new_loss
-                tracker.offer(cur, cur_loss, cur_view)
-                self.similarity = cur_sim
                 if gain < min_gain:
-                    tracker.report(pixel=cur_loss, last=new_loss, **getattr(self, "last", {}))
-                    return tracker.result("converged")
+                    tracker.report(pixel=tracker.best_loss, last=new_loss, **getattr(self, "last", {}))
+                    return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o["min_step"] and \
                         np.abs(half_sim - cur_sim).max() < o["min_step"]:
-                    return tracker.result("converged")
+                    return "converged", aligned
                 pending = (half, half_sim)
-            tracker.report(pixel=cur_loss, last=new_loss, **getattr(self, "last", {}))
-        return tracker.result("converged")
+            tracker.report(pixel=tracker.best_loss, last=new_loss, **getattr(self, "last", {}))
+        return "converged", aligned

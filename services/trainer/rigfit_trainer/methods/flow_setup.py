@@ -5,7 +5,8 @@ what to do) and returns a FlowSetup: the torch rig model of the space, the face 
 moves them), the rigid ones (no facial control moves them: what the 2D stabilisation is measured on), the
 static ones (not the head either: the body, the camera's anchor when the head is fitted), the face height,
 and the similarity's centre and scale in pixels. Helpers: `apply_similarity`, `sample_field` (bilinear
-samples of a flow field at vertex pixels), `visible` (a point z-buffer).
+samples of a flow field at vertex pixels), `visible` (a point z-buffer), `normalised_gray` (what the flow
+compares), `align_rigid` (ECC alignment of two images, for motions too large for the flow).
 """
 
 from __future__ import annotations
@@ -184,3 +185,41 @@ def visible(px: np.ndarray, depth: np.ndarray, shape: tuple[int, int], cell: flo
     ok = np.zeros(len(px), bool)
     ok[inside] = depth[inside] <= front[cy[inside], cx[inside]] + tol
     return ok
+
+
+def normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
+    """uint8 gray, blurred, mean / std normalised over the whole frame (invariant to a global gain and offset,
+    the colour / brightness damage of a deepfake: background pixels shift with the face, so they count)."""
+    import cv2
+
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    if blur and blur > 0:
+        g = cv2.GaussianBlur(g, (0, 0), float(blur))
+    m, s = float(g.mean()), float(g.std())
+    return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
+
+
+def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
+    """A rigid 2D motion (translation and rotation, as a similarity about s.centre) that moves the view onto
+    the target, by ECC on a pyramid: for motions too large for the flow to follow. None if ECC fails."""
+    import cv2
+
+    a = normalised_gray(view, max(blur, 2.0)).astype(np.float32)
+    b = normalised_gray(target, max(blur, 2.0)).astype(np.float32)
+    warp = np.eye(2, 3, dtype=np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
+    try:
+        for level in (4, 2, 1):  # coarse to fine: the translation scales with the level
+            sa, sb = (cv2.resize(x, None, fx=1 / level, fy=1 / level, interpolation=cv2.INTER_AREA) for x in (a, b))
+            w = warp.copy()
+            w[:, 2] /= level
+            _, w = cv2.findTransformECC(sa, sb, w, cv2.MOTION_EUCLIDEAN, crit, None, 5)
+            warp = w.copy()
+            warp[:, 2] *= level
+    except cv2.error:
+        return None
+    r, t = warp[:, :2].astype(np.float64), warp[:, 2].astype(np.float64)  # target(x') = view(x): x' = r x + t
+    c = np.asarray(s.centre, np.float64)
+    shift = t + r @ c - c
+    return np.array([shift[0], shift[1], r[0, 0] - 1.0, r[1, 0]])
+
