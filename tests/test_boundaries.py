@@ -1,4 +1,4 @@
-"""Package boundaries: only the render worker's Blender modules import bpy.
+"""Package boundaries: only the render worker's Blender modules import bpy; the gateway imports no trainer.
 
 Each check imports modules in a FRESH interpreter (bpy is process-global: once any test imports it,
 this process can no longer tell) and reports whether 'bpy' ended up in sys.modules.
@@ -42,7 +42,8 @@ def probe(*modules: str) -> dict:
 def test_proto_trainer_api_do_not_import_bpy():
     got = probe("rigfit_proto", "rigfit_proto.pose", "rigfit_proto.registration", "rigfit_proto.messages",
                 "rigfit_proto.protocol", "rigfit_proto.framing", "rigfit_proto.errors",
-                "rigfit_proto.client", "rigfit_proto.bundle", "rigfit_proto.curve",
+                "rigfit_proto.client", "rigfit_proto.bundle", "rigfit_proto.curve", "rigfit_proto.job",
+                "rigfit_proto.frames", "rigfit_proto.image_files", "rigfit_proto.smoothing",
                 "rigfit_trainer", "rigfit_trainer.fit", "rigfit_trainer.cli_fit", "rigfit_trainer.local_pool",
                 "rigfit_trainer.options", "rigfit_trainer.frames", "rigfit_trainer.params",
                 "rigfit_trainer.methods.approximator", "rigfit_trainer.methods.cmaes",
@@ -75,3 +76,47 @@ def test_each_pure_renderer_module_alone(module):
 def test_renderer_engine_imports_bpy():
     """The positive control: the probe does see bpy when a module really imports it."""
     assert probe("rigfit_renderer.engine")["bpy"] is True
+
+
+GATEWAY = ["rigfit_api.main", "rigfit_api.api.routes.jobs", "rigfit_api.api.routes.rigs",
+           "rigfit_api.api.routes.health", "rigfit_api.api.deps", "rigfit_api.api.schemas", "rigfit_api.store",
+           "rigfit_api.uploads", "rigfit_api.errors", "rigfit_api.settings", "rigfit_api.exporter",
+           "rigfit_api.registrar", "rigfit_api.serve"]
+HEAVY = ("torch", "cma", "rigfit_trainer", "bpy", "rigfit_renderer")
+HEAVY_PROBE = r"""
+import importlib, json, sys
+for m in sys.argv[2:]:
+    importlib.import_module(m)
+if sys.argv[1] == "app":  # building the app (routes, store, settings) must not pull them in either
+    import tempfile
+    from rigfit_api.main import create_app
+    from rigfit_api.settings import Settings
+    with tempfile.TemporaryDirectory() as tmp:
+        create_app(Settings(data=tmp))
+print("PROBE " + json.dumps(sorted(k for k in sys.modules if k.split(".")[0] in %r)))
+""" % (HEAVY,)
+
+
+def heavy_modules(*modules: str, app: bool = False) -> list[str]:
+    proc = subprocess.run([sys.executable, "-c", HEAVY_PROBE, "app" if app else "-", *modules], cwd=REPO,
+                          env=subprocess_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"import of {modules} failed:\n{proc.stderr[-3000:]}"
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("PROBE "))
+    return json.loads(line[len("PROBE "):])
+
+
+def test_gateway_imports_neither_trainer_nor_torch_nor_cma():
+    """The gateway takes the job contract from rigfit_proto.job, frames and smoothing from rigfit_proto."""
+    assert heavy_modules("rigfit_api.main", app=True) == []
+    assert heavy_modules(*GATEWAY) == []
+
+
+def test_job_contract_and_cli_parser_are_light():
+    assert heavy_modules("rigfit_proto.job", "rigfit_proto.frames", "rigfit_proto.smoothing") == []
+    assert heavy_modules("rigfit_api.cli", "rigfit_api.trainer_cli", "rigfit_api.keys_cli", "rigfit_api.up") == []
+
+
+def test_heavy_probe_sees_the_trainer():
+    """The positive control: a module that does import the trainer is seen."""
+    got = heavy_modules("rigfit_trainer.fit", "rigfit_trainer.rig_model")
+    assert "rigfit_trainer.fit" in got and "torch" in got

@@ -96,6 +96,20 @@ def test_usage_errors_are_one_line(args, needles, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("args, module", [
+    (["fit", "rig.glb", "f.png", "--out", "a.json"], "rigfit_trainer.cli_fit"),
+    (["prepare", "reg"], "rigfit_trainer.cli_prepare"),
+])
+def test_a_verb_without_its_package_is_one_line(args, module, monkeypatch, capsys):
+    """rigfit-api does not depend on rigfit-trainer: the verbs that fit name it when it is missing."""
+    from rigfit_api import cli
+
+    monkeypatch.setitem(sys.modules, module, None)  # as if rigfit-trainer were not installed
+    assert cli.main(args) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"rigfit: error: rigfit {args[0]} needs the rigfit-trainer package, which is not installed"]
+
+
 def test_bad_environment_value_is_one_line(tmp_path):
     proc = rigfit("register", "x.glb", "--out", "o", cwd=tmp_path, RIGFIT_RESOLUTION="abc")
     assert_clean_error(proc, "RIGFIT_RESOLUTION", "abc")

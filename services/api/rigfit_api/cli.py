@@ -220,6 +220,8 @@ def _run(args: argparse.Namespace) -> int:
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
 
+# imported only by the verbs that need them (rigfit-api does not depend on them: the gateway never imports them)
+OPTIONAL_PACKAGES = {"rigfit_trainer": "rigfit-trainer", "rigfit_renderer": "rigfit-renderer"}
 BLENDER_VERBS = {"register": "registration failed", "render": "rendering failed"}
 
 
@@ -247,6 +249,13 @@ def _guarded(args: argparse.Namespace) -> int:
         return _run(args)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as e:  # a verb whose package is not installed beside rigfit-api
+        package = OPTIONAL_PACKAGES.get((e.name or "").split(".")[0])
+        if package is None or args.debug:
+            raise
+        print(f"rigfit: error: rigfit {args.command} needs the {package} package, which is not installed",
+              file=sys.stderr)
+        return 1
     except Exception as e:  # noqa: BLE001 - the boundary: typed errors become one line, bugs keep a traceback
         if not isinstance(e, (RigfitError, ValueError, OSError)) and not type(e).__module__.startswith("zmq"):
             raise

@@ -28,8 +28,8 @@ from pathlib import Path
 
 from rigfit_proto.errors import child_error
 from rigfit_proto.bundle import BundleError, bundle_id
-from rigfit_trainer.options import resolve_method
-from rigfit_trainer.smoothing import smooth_frames
+from rigfit_proto.job import resolve_method
+from rigfit_proto.smoothing import smooth_frames
 
 from .errors import ApiError, ConflictError, Unprocessable
 from .registrar import child_env

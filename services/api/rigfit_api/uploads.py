@@ -10,9 +10,9 @@ Contract:
   bytes are counted while unpacking too. Only image entries are kept, in natural order of their names.
 - `stage_frames(uploads, work, out_dir, ...)` turns the `frames` files of POST /jobs (images, or one zip of
   images, or one video or GIF) into `out_dir/<n>.png` (RGB at the registration's resolution, composited on
-  its background, via rigfit_trainer.frames.read_frames) and returns the source labels. Any bad frame fails
+  its background, via rigfit_proto.frames.read_frames) and returns the source labels. Any bad frame fails
   the whole request with a 4xx naming that frame (the caller deletes what was written). Every image's header
-  size is checked against `max_image_pixels` before it is decoded (rigfit_trainer.image_files.image_size,
+  size is checked against `max_image_pixels` before it is decoded (rigfit_proto.image_files.image_size,
   Pillow: the same check `rigfit fit` makes); video streams by their declared size.
 """
 
@@ -29,9 +29,9 @@ from pathlib import Path
 
 from starlette.datastructures import UploadFile
 
-from rigfit_trainer import image_files
-from rigfit_trainer.frames import (IMAGE_EXT, SEQUENCE_EXT, VIDEO_EXT, FrameError, FramesError, natural_key,
-                                    read_frames)
+from rigfit_proto import image_files
+from rigfit_proto.frames import FrameError, FramesError, natural_key, read_frames
+from rigfit_proto.job import IMAGE_EXT, SEQUENCE_EXT, VIDEO_EXT
 
 from .errors import PayloadTooLarge, Unprocessable, mb
 

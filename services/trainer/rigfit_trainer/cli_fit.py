@@ -17,11 +17,11 @@ from pathlib import Path
 
 from rigfit_proto.animation import timing_problem
 from rigfit_proto.errors import RigfitError, child_error
+from rigfit_proto.frames import FrameError, read_frames
+from rigfit_proto.job import parse_options
 from rigfit_proto.registration import FILENAME, Registration
 
 from .fit import FitOutcome, fit_frames
-from .frames import FrameError, read_frames
-from .options import parse_options
 from .progress_bar import ProgressBar
 
 OUT_EXT = (".json", ".fbx", ".bvh", ".glb", ".gltf", ".blend")

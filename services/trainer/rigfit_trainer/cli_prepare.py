@@ -16,11 +16,11 @@ import time
 from pathlib import Path
 
 from rigfit_proto.errors import RigfitError
+from rigfit_proto.job import parse_options
 from rigfit_proto.registration import FILENAME, Registration
 
 from .cli_fit import open_pool
 from .fit import job_space, pool_render
-from .options import parse_options
 
 
 def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, workers: int = 2,

@@ -33,11 +33,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from rigfit_proto.errors import RigfitError
+from rigfit_proto.job import OptionError, parse_options, resolve_method
 from rigfit_proto.registration import Registration
 
 from .confidence import FaceCheck
 from .fit import fit_frame, frame_fields, head_for, job_space, load_encoder, method_for, pool_render, start_point
-from .options import OptionError, parse_options, resolve_method
 
 log = logging.getLogger("rigfit.trainer")
 
@@ -60,7 +60,9 @@ class FrameClaim(Protocol):
 @runtime_checkable
 class FrameQueue(Protocol):
     """The work queue the trainer consumes. A lease is held by one worker at a time; every call but claim counts
-    only while the frame is still leased to that claim (False: the lease was lost, or the job cancelled)."""
+    only while the frame is still leased to that claim (False: the lease was lost, or the job cancelled).
+    Frame states and moves are the job contract's (rigfit_proto.job.TRANSITIONS): claim queued -> active,
+    complete active -> done, fail active -> failed, release active -> queued."""
 
     def claim(self, worker: str, lease_s: float) -> FrameClaim | None:
         """The next queued frame, leased to `worker` for lease_s seconds; None when there is none."""

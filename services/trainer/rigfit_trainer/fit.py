@@ -28,16 +28,16 @@ import numpy as np
 from rigfit_proto.bundle import bundle_id
 from rigfit_proto.client import RenderPool
 from rigfit_proto.errors import RigfitError
+from rigfit_proto.frames import FrameError
+from rigfit_proto.job import JobOptions, resolve_method
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
+from rigfit_proto.smoothing import smooth_frames
 
 from .confidence import FaceCheck
-from .frames import FrameError
 from .imaging import pixel_loss, prepare
 from .methods.base import FitResult, Progress
-from .options import JobOptions, resolve_method
 from .params import ControlSpace, HeadRow, head_row, key_neutrals
-from .smoothing import smooth_frames
 
 
 log = logging.getLogger("rigfit.fit")

@@ -21,14 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rigfit_proto.job import Budget  # noqa: F401  (the job's per-frame budget, defined with the job options)
+
 RenderFn = Callable[[list[np.ndarray]], list[np.ndarray]]
-
-
-@dataclass
-class Budget:
-    renders: int | None = None
-    seconds: float | None = None
-    iterations: int | None = None
 
 
 @dataclass

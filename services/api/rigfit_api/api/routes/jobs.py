@@ -35,8 +35,8 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from rigfit_proto.animation import timing_problem
+from rigfit_proto.job import OptionError, parse_options, resolve_method
 from rigfit_proto.registration import Registration
-from rigfit_trainer.options import OptionError, parse_options, resolve_method
 
 from ...errors import ApiError, BadRequest, ConflictError, NotFoundError, Unprocessable
 from ...exporter import FORMATS, MEDIA_TYPES, animation_document, export_file, write_job_info
