@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from rigfit_proto.animation import MAX_FPS, MAX_FRAME, MIN_FPS
 from pydantic import BaseModel, Field
 
-JobState = Literal["queued", "running", "completed", "failed", "cancelled"]
-ENDED_STATES = ("completed", "failed", "cancelled")
+from rigfit_proto.animation import MAX_FPS, MAX_FRAME, MIN_FPS
+from rigfit_proto.job import JOB_STATES
+
+JobState = Literal[JOB_STATES]  # the job contract's states (rigfit_proto.job), defined there once
 
 
 class ErrorDetail(BaseModel):

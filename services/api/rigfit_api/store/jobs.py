@@ -7,7 +7,7 @@ Contract:
 - `get_job(None, id)` reads any owner's job (trainers, the cli); with an owner it is scoped like every
   other api read: another owner's job is None.
 - `list_jobs` is newest first (created_at, then id, descending), optionally filtered by state (a name
-  outside models.JOB_STATES: ValueError), with the total count of the filtered set.
+  outside rigfit_proto.job.JOB_STATES: ValueError), with the total count of the filtered set.
 - `cancel_job` moves a queued or running job to `cancelled` at once (finished_at now); its queued frames
   are never claimed and trainers fitting its frames see `renew() == False`. A job that has ended already
   is returned unchanged. Not the owner's / missing: None.
@@ -22,8 +22,10 @@ from __future__ import annotations
 
 from sqlalchemy import Connection, delete, func, insert, select, true, update
 
+from rigfit_proto.job import FRAME_ENDED, JOB_ENDED, JOB_STATES, sources
+
 from .errors import Conflict, NotFound
-from .models import FRAME_ENDED, JOB_ACTIVE, JOB_ENDED, JOB_STATES, Frame, Job
+from .models import Frame, Job
 from .rigs import check_page, get_rig
 from .schema import frames, jobs
 
@@ -69,7 +71,8 @@ def list_jobs(conn: Connection, owner: str, offset: int, limit: int,
 
 
 def cancel_job(conn: Connection, owner: str, job_id: str, now: float) -> Job | None:
-    conn.execute(update(jobs).where(jobs.c.id == job_id, jobs.c.owner == owner, jobs.c.state.in_(JOB_ACTIVE))
+    conn.execute(update(jobs).where(jobs.c.id == job_id, jobs.c.owner == owner,
+                                     jobs.c.state.in_(sources("job", "cancelled")))
                  .values(state="cancelled", cancel_requested=true(), finished_at=now))
     return get_job(conn, owner, job_id)
 

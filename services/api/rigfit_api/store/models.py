@@ -1,7 +1,8 @@
 """The store's value types: frozen dataclasses built from rows, never bound to a connection.
 
 Times are UTC epoch seconds (float, `time.time()` of the process that wrote them). JSON columns come back
-as plain dicts. Paths are relative to the data directory (docs/gateway.md, "Data directory").
+as plain dicts. Paths are relative to the data directory (docs/gateway.md, "Data directory"). Job and frame
+states and their allowed moves are the job contract's (rigfit_proto.job), re-exported here for the store.
 """
 
 from __future__ import annotations
@@ -9,11 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-JOB_STATES = ("queued", "running", "completed", "failed", "cancelled")
-JOB_ACTIVE = ("queued", "running")            # may still hand out frames
-JOB_ENDED = ("completed", "failed", "cancelled")
-FRAME_STATES = ("queued", "active", "done", "failed")
-FRAME_ENDED = ("done", "failed")
+from rigfit_proto.job import FRAME_ENDED, FRAME_STATES, JOB_ACTIVE, JOB_ENDED, JOB_STATES
+
+__all__ = ["FRAME_ENDED", "FRAME_STATES", "JOB_ACTIVE", "JOB_ENDED", "JOB_STATES", "Claim", "Frame", "Job",
+           "KeyInfo", "Rig"]
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,8 @@ row locks on PostgreSQL, so it is safe across processes, not just threads):
 - `release`: the lease holder gives the frame back (queued, attempt not counted). False if not holder.
 - Lock order (PostgreSQL, no deadlock cycles): frame row -> store_meta done_seq row -> job row.
   The done_seq row lock is held to commit, so seqs become visible in increasing order.
+- Every state change is one the job contract's table allows (rigfit_proto.job.TRANSITIONS): the conditional
+  UPDATEs match `sources(kind, new)`, and the moves decided in Python pass `check_transition`.
 """
 
 from __future__ import annotations
@@ -29,7 +31,9 @@ import secrets
 
 from sqlalchemy import Connection, and_, case, exists, false, or_, select, update
 
-from .models import JOB_ACTIVE, Claim
+from rigfit_proto.job import JOB_ACTIVE, check_transition, sources
+
+from .models import Claim
 from .schema import frames, jobs, store_meta
 
 MAX_ATTEMPTS = 3
@@ -68,7 +72,7 @@ def _job_error(conn: Connection, job_id: str, failed: int, total: int, done: int
 def end_frame(conn: Connection, job_id: str, n: int, state: str, now: float, *, result: dict | None = None,
               loss: float | None = None, seconds: float | None = None, error: str | None = None) -> None:
     """Frame (already locked / verified by the caller) ends as `done` or `failed`; the job follows."""
-    assert state in ("done", "failed")
+    check_transition("frame", "active", state)
     seq = next_seq(conn)
     conn.execute(update(frames).where(frames.c.job_id == job_id, frames.c.n == n)
                  .values(state=state, result=result, loss=loss, seconds=seconds, error=error,
@@ -77,13 +81,16 @@ def end_frame(conn: Connection, job_id: str, n: int, state: str, now: float, *, 
     row = conn.execute(update(jobs).where(jobs.c.id == job_id).values({counter: counter + 1})
                        .returning(jobs.c.state, jobs.c.frames_total, jobs.c.frames_done,
                                   jobs.c.frames_failed)).first()
-    if row is None or row.state not in JOB_ACTIVE or row.frames_done + row.frames_failed < row.frames_total:
+    if row is None or row.frames_done + row.frames_failed < row.frames_total:
+        return
+    job_state = "completed" if row.frames_done else "failed"
+    if row.state not in sources("job", job_state):  # a cancelled job stays cancelled
         return
     error_text = None
     if row.frames_failed:
         error_text = _job_error(conn, job_id, row.frames_failed, row.frames_total, row.frames_done)
     conn.execute(update(jobs).where(jobs.c.id == job_id)
-                 .values(state="completed" if row.frames_done else "failed", error=error_text,
+                 .values(state=job_state, error=error_text,
                          finished_at=now))
 
 
@@ -115,12 +122,13 @@ def claim(conn: Connection, worker: str, lease_s: float, now: float) -> Claim | 
                 end_frame(conn, job.id, f.n, "failed", now,
                           error=f"trainer died {f.attempts} times on this frame (last: {f.lease_owner})")
                 continue
+            check_transition("frame", f.state, "active")
             lease = secrets.token_hex(16)
             attempts = f.attempts + 1
             conn.execute(update(frames).where(frames.c.job_id == job.id, frames.c.n == f.n)
                          .values(state="active", lease_owner=worker, lease_token=lease,
                                  lease_expires=now + lease_s, attempts=attempts))
-            conn.execute(update(jobs).where(jobs.c.id == job.id, jobs.c.state == "queued")
+            conn.execute(update(jobs).where(jobs.c.id == job.id, jobs.c.state.in_(sources("job", "running")))
                          .values(state="running", started_at=now))
             prev = None
             if f.n > 0:

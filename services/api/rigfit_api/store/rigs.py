@@ -15,8 +15,10 @@ from __future__ import annotations
 
 from sqlalchemy import Connection, delete, func, insert, select
 
+from rigfit_proto.job import JOB_ACTIVE
+
 from .errors import Conflict
-from .models import JOB_ACTIVE, Rig
+from .models import Rig
 from .schema import jobs, rigs
 
 
