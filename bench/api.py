@@ -51,11 +51,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_up(data: Path, workers: int) -> tuple[subprocess.Popen, str, str, list[str]]:
-    """`rigfit up` -> (process, base URL, API key, its output lines so far)."""
+def start_up(data: Path, workers: int, env: dict | None = None) -> tuple[subprocess.Popen, str, str, list[str]]:
+    """`rigfit up` -> (process, base URL, API key, its output lines so far; the list keeps growing)."""
     port = free_port()
     proc = subprocess.Popen([str(RIGFIT), "up", "--port", str(port), "--workers", str(workers), "--data", str(data)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+                            bufsize=1, env=env)
     lines: list[str] = []
     url = key = None
     deadline = time.monotonic() + 300
