@@ -146,6 +146,15 @@ def test_a_crashing_registration_child_is_one_line(env, tmp_path, monkeypatch, h
     assert signal.SIGSEGV == 11
 
 
+def test_a_registration_program_that_cannot_start_names_no_path(env, tmp_path, monkeypatch, healthy):
+    missing = tmp_path / "nowhere" / "rigfit"
+    monkeypatch.setattr(registrar, "rigfit_executable", lambda: str(missing))
+    resp = env["client"].post(f"{API}/rigs", headers=H(env), files={"file": ("any.glb", b"glTF-no-child")})
+    assert resp.status_code == 503 and resp.json()["error"]["code"] == "registrar_unavailable", resp.text
+    assert str(tmp_path) not in resp.text and "nowhere" not in resp.text, resp.text
+    assert_no_leak(resp.text, env["roots"])
+
+
 # -- frames -------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("case", FRAME_CASES, ids=lambda c: c.name)

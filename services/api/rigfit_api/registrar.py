@@ -83,7 +83,10 @@ def _run_register(upload: Path, reg: Path, options: dict[str, str], timeout_s: f
             raise Unprocessable(f"registering the rig took longer than {timeout_s:g} s (register_timeout_s)",
                                 "rig_timeout") from None
         except OSError as e:
-            raise ApiError(503, "registrar_unavailable", f"cannot run {rigfit_executable()}: {e.strerror or e}") from None
+            log.error("cannot run %s: %s", rigfit_executable(), e)  # the path goes to the log, not to the client
+            raise ApiError(503, "registrar_unavailable",
+                           f"the registration program cannot be started ({e.strerror or type(e).__name__}): "
+                           "the server's installation is broken, tell its operator") from None
     if proc.returncode != 0:
         log.info("rigfit register failed (exit %s): %s", proc.returncode, proc.stderr[-2000:])
         fallback = "registration failed" if proc.returncode < 0 else f"registration failed (exit {proc.returncode})"
