@@ -7,7 +7,7 @@
 
 The issue-6 goal counts seconds per frame as "the mean over a sequence of at least 30 frames, after per-rig
 preparation". bench/fit.py fits independent frames, each from neutral; this script measures the path a video
-takes: `rigfit_trainer.fit.fit_frames` (the function behind `rigfit fit` and the trainer daemon) with the
+takes: `rigfit_trainer.pipeline.fit_frames` (`rigfit fit`: the pipeline the trainer daemon uses too) with the
 job options given (default: the defaults), so each frame starts from the best of neutral, the previous
 frame's fit and the prepared start encoder's prediction, and is checked for confidence and flags.
 
@@ -42,7 +42,7 @@ import fit as bench_fit  # noqa: E402  (bench/fit.py: RigRun, the GT generators,
 import targets  # noqa: E402
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
-from rigfit_trainer.fit import fit_frames  # noqa: E402
+from rigfit_trainer.pipeline import fit_frames  # noqa: E402
 from rigfit_trainer.options import parse_options  # noqa: E402
 
 REPO = targets.REPO

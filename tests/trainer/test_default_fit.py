@@ -22,7 +22,7 @@ import pytest
 
 from conftest import run_python
 from rigfit_proto.registration import Registration
-from rigfit_trainer.fit import fit_frames
+from rigfit_trainer.pipeline import fit_frames
 from rigfit_trainer.options import parse_options
 from rigfit_trainer.params import ControlSpace
 from trainer_helpers import jaw_open_gt

@@ -201,7 +201,7 @@ def test_torch_model_with_a_head_row_matches_blender(name, registered, tmp_path)
 
 @needs_bpy
 def test_default_fit_recovers_a_turned_head(registered):
-    from rigfit_trainer.fit import fit_frames
+    from rigfit_trainer.pipeline import fit_frames
     from rigfit_trainer.local_pool import LocalPool
     from trainer_helpers import jaw_open_gt
 

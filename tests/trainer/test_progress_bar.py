@@ -2,7 +2,7 @@
 
 import io
 
-from rigfit_trainer.fit import FrameReport
+from rigfit_trainer.pipeline import FrameReport
 from rigfit_trainer.methods.base import Progress
 from rigfit_trainer.progress_bar import ProgressBar
 

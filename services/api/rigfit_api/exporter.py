@@ -5,9 +5,9 @@ Contract:
   frames (DATA/jobs/<id>/job.json: fps, start_frame, rig_sha256, armature, registration_bundle, method), so
   the document stays the same even after its rig is deleted.
 - `animation_document(settings, store, job)` -> (document, partial): the rigfit.animation/1 document
-  (docs/contract.md; the fields rigfit_trainer.fit.fit_frames writes) of the job's done frames in n order, frame n
-  keyed at start_frame + n (failed frames are absent). `partial` is True while the job may still add frames
-  (queued/running); the document then carries `"partial": true`.
+  (docs/contract.md; the fields rigfit_trainer.pipeline writes, its internal `params` left out) of the job's
+  done frames in n order, frame n keyed at start_frame + n (failed frames are absent). `partial` is True
+  while the job may still add frames (queued/running); the document then carries `"partial": true`.
 - `export_file(settings, store, job, fmt)` -> the path of DATA/jobs/<id>/animation.<ext>, exported on first
   request by `python -m rigfit_renderer.export REG ANIM.json OUT` (the gateway never imports bpy) and kept.
   409 `job_not_finished` while the job is queued/running, 409 `animation_empty` when no frame was fitted,
@@ -105,7 +105,7 @@ def animation_document(settings: Settings, store: Store, job: Job) -> tuple[dict
             continue
         item = {"frame": start + f.n, "source": f.source, "loss": f.loss, "confidence": None, "flags": [],
                 "bones": {}, "shape_keys": {}}
-        item.update({k: v for k, v in f.result.items() if k != "frame"})
+        item.update({k: v for k, v in f.result.items() if k not in ("frame", "params")})  # params: the trainer's own
         if item.get("loss") is None:
             item["loss"] = f.loss
         frames.append(item)

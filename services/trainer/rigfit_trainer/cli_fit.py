@@ -21,7 +21,7 @@ from rigfit_proto.frames import FrameError, read_frames
 from rigfit_proto.job import parse_options
 from rigfit_proto.registration import FILENAME, Registration
 
-from .fit import FitOutcome, fit_frames
+from .pipeline import FitOutcome, fit_frames
 from .progress_bar import ProgressBar
 
 OUT_EXT = (".json", ".fbx", ".bvh", ".glb", ".gltf", ".blend")

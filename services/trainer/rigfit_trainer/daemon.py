@@ -7,9 +7,9 @@ This package never imports rigfit_api: the CLI wires them.
 `pool` is a rigfit_proto.client.RenderPool (or LocalPool's client) reaching the render workers; `data` the
 data directory that the claim's relative paths (frame_path, reg_path) point into.
 
-Per claimed frame: the registration and the job's options are loaded (cached per rig), the frame PNG is read,
-the fit starts from frame n-1's fitted pose when the store has it (else neutral; neutral also when it is
-closer), runs the job's method within its budget, writes the preview sheet (target | fit | difference) to
+Per claimed frame: the job's RigPipeline (rigfit_trainer.pipeline: the chain `rigfit fit` runs too; made once
+per rig and options) fits the frame PNG, starting from frame n-1's parameters when the store has its result
+(else neutral; neutral also when it is closer), within the job's budget, writes the preview sheet (target | fit | difference) to
 DATA/jobs/<job>/previews/<n>.png and then the result, once. Meanwhile a keeper thread renews the lease every
 lease_s / 3; if renewal fails (the job was cancelled, or the lease was lost to another trainer) the fit is
 stopped and its result discarded. On `stop` (SIGTERM, Ctrl-C) the in-flight frame is released, i.e. requeued.
@@ -23,26 +23,27 @@ leaves its lease to expire; the store hands the frame out again and fails it aft
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from collections import OrderedDict
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from rigfit_proto.errors import RigfitError
-from rigfit_proto.job import OptionError, parse_options, resolve_method
+from rigfit_proto.job import OptionError, parse_options
 from rigfit_proto.registration import Registration
 
-from .confidence import FaceCheck
-from .fit import fit_frame, frame_fields, head_for, job_space, load_encoder, method_for, pool_render, start_point
+from .pipeline import RigPipeline
 
 log = logging.getLogger("rigfit.trainer")
 
 RETRY_BACKOFF_S = 2.0
 MAX_RETRIES = 3  # unexpected errors on one frame before this trainer fails it (not an endless requeue loop)
+MAX_PIPELINES = 8  # (rig, job options) pipelines kept ready, least recently used out
 
 
 class FrameClaim(Protocol):
@@ -82,14 +83,6 @@ class FrameQueue(Protocol):
 
 class FrameFailed(RigfitError):
     """This frame cannot be fitted, whoever tries (the message says why)."""
-
-
-@dataclass
-class _Rig:
-    reg: Registration
-    handle: object  # the pool's rig handle (pool.add_rig)
-    neutral: dict  # control names tuple -> (neutral render, its FaceCheck, start encoder or None), per ControlSpace
-    heads: dict = field(default_factory=dict)  # head_motion -> its head row (fit.head_for), read once
 
 
 def _read_frame(path: Path) -> np.ndarray:
@@ -144,57 +137,47 @@ class Trainer:
 
     def __init__(self, store: FrameQueue, pool, data: Path, worker_id: str, lease_s: float = 30.0):
         self.store, self.pool, self.data, self.worker_id, self.lease_s = store, pool, Path(data), worker_id, lease_s
-        self._rigs: dict[str, _Rig] = {}
+        self._regs: dict[str, tuple[Registration, object]] = {}  # reg_path -> (registration, pool rig handle)
+        self._pipes: OrderedDict[tuple[str, str], RigPipeline] = OrderedDict()  # (reg_path, options) -> pipeline
         self._retries: dict[tuple[str, int], int] = {}
         self.frames_done = 0
 
-    def _rig(self, reg_path: str) -> _Rig:
-        if reg_path not in self._rigs:
-            reg_dir = self.data / reg_path
+    def _pipeline(self, reg_path: str, options: dict) -> RigPipeline:
+        """The job's pipeline (fit.py's chain for a rig and its options), made once per rig and options."""
+        key = (reg_path, json.dumps(options, sort_keys=True))
+        if key in self._pipes:
+            self._pipes.move_to_end(key)
+            return self._pipes[key]
+        try:
+            opts = parse_options(options)
+        except OptionError as e:
+            raise FrameFailed(f"job options: {e.message}") from None
+        reg_dir = self.data / reg_path
+        if reg_path not in self._regs:
             try:
                 reg = Registration.load(reg_dir)
             except Exception as e:  # noqa: BLE001 - any unloadable registration is this frame's (and job's) end
                 raise FrameFailed(f"the rig's registration does not load: {e}") from None
-            self._rigs[reg_path] = _Rig(reg, self.pool.add_rig(reg_dir), {})
-        return self._rigs[reg_path]
+            self._regs[reg_path] = (reg, self.pool.add_rig(reg_dir))
+        reg, handle = self._regs[reg_path]
+        try:
+            pipe = RigPipeline(reg_dir, opts, self.pool, reg=reg, rig=handle)
+        except (ValueError, RigfitError) as e:
+            raise FrameFailed(str(e)) from None
+        self._pipes[key] = pipe
+        while len(self._pipes) > MAX_PIPELINES:
+            self._pipes.popitem(last=False)
+        return pipe
 
     def fit(self, claim, halt: threading.Event) -> tuple[dict, float, np.ndarray, np.ndarray]:
         """Fit one claimed frame -> (result frame dict, loss, target, fit render). Raises FrameFailed."""
-        try:
-            opts = parse_options(claim.options)
-        except OptionError as e:
-            raise FrameFailed(f"job options: {e.message}") from None
-        rig = self._rig(claim.reg_path)
-        try:
-            if opts.head_motion not in rig.heads:
-                rig.heads[opts.head_motion] = head_for(rig.reg, self.data / claim.reg_path, opts)
-            space = job_space(rig.reg, self.data / claim.reg_path, opts, head=rig.heads[opts.head_motion])
-        except ValueError as e:
-            raise FrameFailed(str(e)) from None
+        pipe = self._pipeline(claim.reg_path, claim.options)
         target = _read_frame(self.data / claim.frame_path)
-        if target.shape[:2] != tuple(rig.reg.camera.resolution)[::-1]:
+        if target.shape[:2] != tuple(pipe.reg.camera.resolution)[::-1]:
             raise FrameFailed(f"frame is {target.shape[1]}x{target.shape[0]}, the rig renders "
-                              f"{rig.reg.camera.resolution[0]}x{rig.reg.camera.resolution[1]}")
-
-        render = pool_render(self.pool, rig.handle, space)
-        key = tuple(space.names)
-        if key not in rig.neutral:
-            img = render([space.neutral()])[0]
-            rig.neutral[key] = (img, FaceCheck(img), load_encoder(self.data / claim.reg_path, space))
-        neutral_img, check, encoder = rig.neutral[key]
-        prev = None
-        if claim.prev_result and claim.prev_result.get("bones"):
-            prev = space.from_pose(claim.prev_result["bones"], opts.expressiveness,
-                                   shape_keys=claim.prev_result.get("shape_keys"))
-        init = start_point(space, render, target, prev, neutral_img, encoder)
-        try:
-            method = method_for(resolve_method(opts.method, rig.reg), opts.method_options, rig.reg,
-                                self.data / claim.reg_path)
-        except RigfitError as e:
-            raise FrameFailed(str(e)) from None
-        res = fit_frame(method, check, target, space, render, opts.to_budget(), init, halt)
-        result = {"source": claim.source, **frame_fields(space, res, opts.expressiveness), "renders": res.renders,
-                  "stopped": res.stopped}
+                              f"{pipe.reg.camera.resolution[0]}x{pipe.reg.camera.resolution[1]}")
+        res = pipe.fit(target, pipe.prev_from(claim.prev_result), halt)
+        result = {"source": claim.source, **pipe.fields(res), "renders": res.renders, "stopped": res.stopped}
         return result, res.loss, target, res.image
 
     def step(self, stop: threading.Event) -> bool:

@@ -1,16 +1,13 @@
-"""Fitting a sequence of frames: the loop behind `rigfit fit` (and, later, the gateway's trainers).
+"""The parts of a frame's fit that every caller shares (the chain itself: rigfit_trainer.pipeline).
 
-fit_frames(reg_dir, frames, options, pool) renders through a RenderPool (embedded or remote: one code
-path), fits every frame in order with the chosen method (a single frame starts from neutral; each next
-frame warm-starts from the previous fit; with a prepared start encoder, `rigfit prepare`, its prediction for
-the frame is a candidate start too) and returns the animation document (format rigfit.animation/1)
-plus the frames it could not fit. Ground truth never enters here.
+`job_space` (the control space a job fits), `pool_render` (its render function), `method_for` (a method for a
+registration), `start_point` (where a frame's fit starts), `fit_frame` (one frame with the face checks) and
+`frame_fields` (the animation frame's fields). Ground truth never enters here.
 
-Every frame (here and in the gateway's trainer) goes through `fit_frame`: a target that does not look like
-the rig's face is not fitted (flag `no_face`, the start pose held); a fit whose render does not explain the
-target (flag `low_confidence`) is replaced by the start pose too, so a blank or unrelated frame never
-yields a wild pose (rigfit_trainer.confidence). With `smoothing` > 0 the finished sequence is smoothed
-(rigfit_trainer.smoothing; the per-frame `loss` stays the unsmoothed fit's).
+Every frame goes through `fit_frame`: a target that does not look like the rig's face is not fitted (flag
+`no_face`, the start pose held); a fit whose render does not explain the target (flag `low_confidence`) is
+replaced by the start pose too, so a blank or unrelated frame never yields a wild pose
+(rigfit_trainer.confidence).
 """
 
 from __future__ import annotations
@@ -18,21 +15,17 @@ from __future__ import annotations
 import importlib
 import logging
 import threading
-import time
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from rigfit_proto.bundle import bundle_id
 from rigfit_proto.client import RenderPool
 from rigfit_proto.errors import RigfitError
-from rigfit_proto.frames import FrameError
-from rigfit_proto.job import JobOptions, resolve_method
+from rigfit_proto.job import JobOptions
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
-from rigfit_proto.smoothing import smooth_frames
 
 from .confidence import FaceCheck
 from .imaging import pixel_loss, prepare
@@ -159,70 +152,3 @@ def frame_fields(space: ControlSpace, fit: FrameFit, expressiveness: float) -> d
     return {"loss": fit.loss, "confidence": fit.confidence, "flags": fit.flags,
             "bones": {b: ch.model_dump(exclude_none=True) for b, ch in pose.bones.items()},
             "shape_keys": dict(pose.shape_keys)}
-
-
-@dataclass
-class FrameReport:
-    n: int
-    source: str
-    loss: float
-    neutral_loss: float
-    renders: int
-    seconds: float
-    preview: tuple[np.ndarray, np.ndarray] | None = None  # (target, fit) RGB
-
-
-@dataclass
-class FitOutcome:
-    animation: dict
-    failed: list[tuple[str, str]] = field(default_factory=list)  # (source, why)
-    reports: list[FrameReport] = field(default_factory=list)
-
-
-def fit_frames(reg_dir: str | Path, frames: Iterable, options: JobOptions, pool: RenderPool, *, fps: float = 24.0,
-               start_frame: int = 0, on_frame: Callable[[FrameReport], None] | None = None,
-               on_progress: Callable[[Progress], None] | None = None, stop: threading.Event | None = None,
-               keep_previews: bool = False) -> FitOutcome:
-    """Fit every frame; a frame that fails (unreadable, wrong size, refused by the pool) is named, not fatal."""
-    reg = Registration.load(reg_dir)
-    space = job_space(reg, reg_dir, options)
-    rig = pool.add_rig(reg_dir)
-
-    render = pool_render(pool, rig, space)
-    name = resolve_method(options.method, reg)
-    method = method_for(name, options.method_options, reg, reg_dir)
-    (neutral_img,) = render([space.neutral()])
-    check = FaceCheck(neutral_img)
-    encoder = load_encoder(reg_dir, space)
-    out = {"format": "rigfit.animation/1", "rig_sha256": reg.rig.sha256, "armature": reg.rig.armature,
-           "fps": fps, "start_frame": start_frame, "frames": [],
-           "registration_bundle": bundle_id(reg_dir), "method": name}
-    outcome = FitOutcome(out)
-    u_prev = space.neutral()
-    for n, item in enumerate(frames):
-        if stop is not None and stop.is_set():
-            break
-        if isinstance(item, FrameError):
-            outcome.failed.append((item.source, item.message))
-            continue
-        source, target = item
-        t0 = time.monotonic()
-        try:
-            init = start_point(space, render, target, u_prev if n else None, neutral_img, encoder)
-            result = fit_frame(method, check, target, space, render, options.to_budget(), init, stop, on_progress)
-        except Exception as e:  # noqa: BLE001 - one frame's failure (a pool error) must not lose the others
-            outcome.failed.append((source, f"{type(e).__name__}: {e}"))
-            continue
-        u_prev = result.u
-        out["frames"].append({"frame": start_frame + n, "source": source,
-                              **frame_fields(space, result, options.expressiveness)})
-        report = FrameReport(n, source, result.loss, pixel_loss(prepare(target), prepare(neutral_img)),
-                             result.renders, time.monotonic() - t0)
-        if keep_previews:
-            report.preview = (target, result.image)
-        outcome.reports.append(report)
-        if on_frame is not None:
-            on_frame(report)
-    if options.smoothing > 0:
-        out["frames"] = smooth_frames(out["frames"], options.smoothing, fps)
-    return outcome

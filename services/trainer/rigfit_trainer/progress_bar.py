@@ -16,7 +16,7 @@ import sys
 import time
 from typing import TextIO
 
-from .fit import FrameReport
+from .pipeline import FrameReport
 from .methods.base import Progress
 
 WIDTH = 24  # characters of the bar itself
