@@ -195,7 +195,8 @@ class Method:
 
     def _stabilise(self, s: FlowSetup, sim: np.ndarray, rigid) -> np.ndarray:
         """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
-        Huber IRLS; linear in (tx, ty, a, b)); `sim` unchanged when there are fewer than 20 of them."""
+        Huber IRLS; linear in (tx, ty, a, b)); `sim` unchanged when there are fewer than 20 of them, or when
+        fewer than `frame_agree` of them agree with it within 2 `frame_tol` px."""
         if rigid is None or len(rigid[0]) < 20:
             return sim
         q, goal, mats = rigid
@@ -214,7 +215,14 @@ class Method:
             hess = np.einsum("nad,nae->de", jac, mj) + 1e-6 * np.diag([1, 1, s.scale_px ** 2, s.scale_px ** 2])
             x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
         change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
-        return x if change.max() >= float(self.options["stab_min_px"]) else sim
+        if change.max() < float(self.options["stab_min_px"]):
+            return sim
+        # the anchors must agree on it: where the moving head covers or uncovers some of them (the neck and
+        # collar of a warped frame), their flow is the head's, and a similarity fitted to it is not the frame's
+        res = np.einsum("nad,d->na", jac, x) - rhs
+        r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
+        agree = float(np.mean(r <= 2.0 * float(self.options["frame_tol"])))
+        return x if not self.options["frame_agree"] or agree >= float(self.options["frame_agree"]) else sim
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False,
