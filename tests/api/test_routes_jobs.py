@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from rigfit_api.api.routes import jobs as jobs_routes
+from rigfit_api.api import events as job_events
 from rigfit_api.main import Retention, create_app
 from api_helpers import assert_error
 from rigfit_api.settings import Settings
@@ -446,8 +446,8 @@ def test_job_life_events_previews_and_animation(env):
 
 def test_live_event_stream(env, monkeypatch):
     """The stream follows a running job: progress as frames end, heartbeats while idle, done at the end."""
-    monkeypatch.setattr(jobs_routes, "POLL_S", 0.05)
-    monkeypatch.setattr(jobs_routes, "HEARTBEAT_S", 0.2)
+    monkeypatch.setattr(job_events, "POLL_S", 0.05)
+    monkeypatch.setattr(job_events, "HEARTBEAT_S", 0.2)
     store = env["store"]
     jid = post_job(env, [("a.png", png(seed=7), "image/png"), ("b.png", png(seed=8), "image/png")]).json()["id"]
     only_active(env, jid)

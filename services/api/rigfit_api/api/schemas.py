@@ -7,12 +7,15 @@ the routes themselves (so the API key is checked before the upload is read) and 
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, Field
 
 from rigfit_proto.animation import MAX_FPS, MAX_FRAME, MIN_FPS
 from rigfit_proto.job import JOB_STATES
+
+if TYPE_CHECKING:
+    from ..store.models import Job
 
 JobState = Literal[JOB_STATES]  # the job contract's states (rigfit_proto.job), defined there once
 
@@ -101,3 +104,16 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     s: {"model": ErrorBody, "description": d} for s, d in {
         400: "bad request", 401: "missing, unknown or revoked X-API-Key", 404: "not found (or another key's)",
         409: "state conflict", 413: "upload too large", 422: "invalid input"}.items()}
+
+
+def eta_s(job: "Job", now: float) -> float | None:
+    """Seconds left: elapsed since started_at / frames ended x frames left; None when unknown."""
+    if job.state in ("completed", "failed"):
+        return 0.0
+    if job.state != "running" or job.started_at is None:
+        return None
+    ended = job.frames_done + job.frames_failed
+    if ended <= 0:
+        return None
+    left = max(job.frames_total - ended, 0)
+    return round(max(now - job.started_at, 0.0) / ended * left, 3)

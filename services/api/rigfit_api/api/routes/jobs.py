@@ -6,11 +6,8 @@
   max_frames, max_image_pixels; bad options: 400 `bad_options` / 422 `option_unsupported`.
 - GET /jobs?offset&limit&state (newest first), GET /jobs/{id}: JobPublic, with `eta_s` = elapsed since
   started_at / frames ended x frames left (null when unknown, 0 once completed or failed).
-- GET /jobs/{id}/events: server-sent events (polls the store every POLL_S): `frame` {n, state, loss,
-  confidence, preview_url, error} for every ended frame in done_seq order, `progress` {frames_done,
-  frames_failed, frames_total, eta_s} when it changes, `done` {state, error} at the end, then the stream
-  closes. Every event has `id: <done_seq of the last frame sent>`, so `Last-Event-ID` resumes after it; a
-  comment line every HEARTBEAT_S keeps proxies from closing an idle stream.
+- GET /jobs/{id}/events: server-sent events (rigfit_api.api.events): `frame`, `progress`, `done`; every event
+  has an `id:` that `Last-Event-ID` resumes after (422 unless an integer >= 0).
 - GET /jobs/{id}/frames/{n}/preview.png: the trainer's target | fit | difference sheet (404 until written).
 - GET /jobs/{id}/animation?format=json|fbx|bvh|glb|blend: see rigfit_api.exporter.
 - POST /jobs/{id}/cancel: 200 with the job (state cancelled); 409 `job_finished` for an ended job.
@@ -19,8 +16,6 @@ Another key's job answers 404 `job_not_found`, exactly like a missing one.
 
 from __future__ import annotations
 
-import asyncio
-import json
 import math
 import shutil
 import time
@@ -29,9 +24,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import FileResponse, JSONResponse
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
+from sse_starlette import EventSourceResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from rigfit_proto.animation import timing_problem
@@ -41,31 +37,18 @@ from rigfit_proto.registration import Registration
 from ...errors import ApiError, BadRequest, ConflictError, NotFoundError, Unprocessable
 from ...exporter import FORMATS, MEDIA_TYPES, animation_document, export_file, write_job_info
 from ...store.errors import NotFound
-from ...store.models import Frame, Job, Rig
+from ...store.models import Job, Rig
 from ...uploads import ByteBudget, FrameLimits, stage_frames
 from ..deps import OwnerDep, SettingsDep, StoreDep, Offset, FrameIndex
-from ..schemas import ERROR_RESPONSES, JobCreate, JobPublic, JobsPublic, JobState, multipart_body
+from ..events import event_response, resume_seq
+from ..schemas import ERROR_RESPONSES, JobCreate, JobPublic, JobsPublic, JobState, eta_s, multipart_body
 from .rigs import _text_field
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses=ERROR_RESPONSES)
-POLL_S = 0.5
-HEARTBEAT_S = 15.0
 FORM_FIELDS = ("rig_id", "frames", "options", "fps", "start_frame")
 MAX_FIELD_BYTES = 1024 * 1024
 DEFAULT_FPS = 24.0
 
-
-def eta_s(job: Job, now: float) -> float | None:
-    """Seconds left: elapsed since started_at / frames ended x frames left; None when unknown."""
-    if job.state in ("completed", "failed"):
-        return 0.0
-    if job.state != "running" or job.started_at is None:
-        return None
-    ended = job.frames_done + job.frames_failed
-    if ended <= 0:
-        return None
-    left = max(job.frames_total - ended, 0)
-    return round(max(now - job.started_at, 0.0) / ended * left, 3)
 
 
 def job_public(job: Job, now: float | None = None) -> JobPublic:
@@ -255,68 +238,10 @@ async def animation(job_id: str, owner: OwnerDep, settings: SettingsDep, store: 
 
 # -- events ----------------------------------------------------------------------------------------------------------
 
-def _event(name: str, data: dict, seq: int) -> str:
-    return f"id: {seq}\nevent: {name}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
-
-
-def _frame_data(job_id: str, f: Frame) -> dict:
-    result = f.result or {}
-    data = {"n": f.n, "state": f.state, "source": f.source, "loss": f.loss, "confidence": result.get("confidence"),
-            "preview_url": f"/api/v1/jobs/{job_id}/frames/{f.n}/preview.png" if f.state == "done" else None}
-    if f.state == "failed":
-        data["error"] = f.error
-    return data
-
-
-def _progress_data(job: Job) -> dict:
-    return {"frames_done": job.frames_done, "frames_failed": job.frames_failed, "frames_total": job.frames_total,
-            "eta_s": eta_s(job, time.time()), "state": job.state}
-
-
-async def _events(request: Request, store, owner: str, job_id: str, seq: int):
-    last_progress = None
-    last_sent = time.monotonic()
-    yield "retry: 2000\n\n"
-    while True:
-        job = await run_in_threadpool(store.get_job, owner, job_id)
-        if job is None:  # deleted (retention) while streaming
-            yield _event("done", {"state": "deleted", "error": "the job was deleted"}, seq)
-            return
-        ended = await run_in_threadpool(store.ended_frames, job_id, seq)
-        for f in ended:  # read after the job: a job seen ended has all its frames ended
-            seq = max(seq, f.done_seq or 0)
-            yield _event("frame", _frame_data(job_id, f), seq)
-        progress = _progress_data(job)
-        key = (job.frames_done, job.frames_failed, job.state)
-        if key != last_progress:
-            last_progress = key
-            yield _event("progress", progress, seq)
-            last_sent = time.monotonic()
-        if ended:
-            last_sent = time.monotonic()
-        if job.ended:
-            yield _event("done", {"state": job.state, "error": job.error}, seq)
-            return
-        if time.monotonic() - last_sent >= HEARTBEAT_S:
-            yield ": heartbeat\n\n"
-            last_sent = time.monotonic()
-        if await request.is_disconnected():
-            return
-        await asyncio.sleep(POLL_S)
-
-
 @router.get("/{job_id}/events", summary="server-sent events: progress, frame, done",
             responses={200: {"content": {"text/event-stream": {}}}})
-async def job_events(job_id: str, request: Request, owner: OwnerDep, store: StoreDep,
-                     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None) -> StreamingResponse:
-    seq = 0
-    if last_event_id is not None and last_event_id.strip():
-        try:
-            seq = int(last_event_id.strip())
-        except ValueError:
-            raise Unprocessable("Last-Event-ID must be an id this stream sent (an integer)") from None
-        if seq < 0:
-            raise Unprocessable("Last-Event-ID must be >= 0")
+async def job_events(job_id: str, owner: OwnerDep, store: StoreDep,
+                     last_event_id: Annotated[str | None, Header(alias="Last-Event-ID")] = None) -> EventSourceResponse:
+    seq = resume_seq(last_event_id)
     job = await run_in_threadpool(owned_job, store, owner, job_id)
-    return StreamingResponse(_events(request, store, owner, job.id, seq), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return event_response(store, owner, job.id, seq)
