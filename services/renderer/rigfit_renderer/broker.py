@@ -11,7 +11,8 @@ Contract (rigfit.render/1, see rigfit_proto.protocol):
 - Routing: per-client queues served round robin; a batch goes to an idle worker whose loaded rig is the
   batch's, else one that has it cached, else the least recently used idle worker (which fetches it).
 - Rigs: clients upload bundles with RIG_PUT (or name a registration folder this machine can read);
-  workers fetch them with RIG_FETCH. Bundles are verified against their id and kept in memory (LRU).
+  workers fetch them with RIG_FETCH. The broker only routes those messages: the bundles (verified
+  against their id, kept in memory, LRU) are rigfit_renderer.rig_store's.
 - Peers speaking another protocol version are refused with ERROR version_mismatch and a log line.
 """
 
@@ -21,19 +22,18 @@ import collections
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import zmq
 
 from rigfit_proto import framing
 from rigfit_proto import protocol as P
-from rigfit_proto.bundle import BundleError, bundle_id, pack, verify
 from rigfit_proto.messages import Disconnect, ErrorReply, Heartbeat, Ready, RigAck, RigChunk, Status
+
+from .rig_store import MAX_BUNDLE, RigPutError, RigStore  # noqa: F401  (MAX_BUNDLE: importable from here too)
 
 log = logging.getLogger("rigfit.broker")
 POISON_DEATHS = 2
-MAX_BUNDLE = 4 << 30
 
 
 @dataclass(eq=False)  # identity: a queue lookup must not compare fields
@@ -56,36 +56,6 @@ class WorkerInfo:
     expires_at: float
     task: Task | None = None
     used_at: float = 0.0
-
-
-@dataclass
-class RigStore:
-    """Verified bundles in memory, least recently used out beyond max_bytes; uploads in progress."""
-
-    max_bytes: int = 4 << 30
-    bundles: collections.OrderedDict = field(default_factory=collections.OrderedDict)
-    uploads: dict = field(default_factory=dict)  # (client, rig) -> bytearray
-
-    def get(self, rig: str) -> bytes | None:
-        if rig in self.bundles:
-            self.bundles.move_to_end(rig)
-        return self.bundles.get(rig)
-
-    def add(self, rig: str, data: bytes) -> None:
-        verify(data, rig)  # raises BundleError
-        self.bundles[rig] = data
-        while sum(map(len, self.bundles.values())) > self.max_bytes and len(self.bundles) > 1:
-            self.bundles.popitem(last=False)
-
-    def from_path(self, rig: str, path: str | None) -> bool:
-        """Pack a registration folder readable here if it is that bundle (a shared disk)."""
-        try:
-            if path and Path(path, "scene.blend").is_file() and bundle_id(path) == rig:
-                self.add(rig, pack(path)[1])
-                return True
-        except (BundleError, OSError) as e:
-            log.info("cannot use %s for rig %s: %s", path, rig[:12], e)
-        return False
 
 
 class Broker:
@@ -142,7 +112,7 @@ class Broker:
     def status(self) -> Status:
         return Status(workers=len(self.workers), idle=sum(w.task is None for w in self.workers.values()),
                       queued=sum(map(len, self.queues.values())),
-                      inflight=sum(w.task is not None for w in self.workers.values()), rigs=list(self.store.bundles),
+                      inflight=sum(w.task is not None for w in self.workers.values()), rigs=self.store.rigs(),
                       busy_pids=[w.pid for w in self.workers.values() if w.task is not None])
 
     # -- messages -------------------------------------------------------------------------------
@@ -245,33 +215,20 @@ class Broker:
     def _on_rig_fetch(self, rid, worker, raw, frames) -> None:
         msg, _ = framing.decode(frames)
         self.stats["rig_fetch"] += 1
-        data = self.store.get(msg.rig)
-        if data is None:
+        got = self.store.chunk(msg.rig, msg.offset, msg.size)
+        if got is None:
             return self._error(rid, None, P.RIG_NOT_FOUND, f"the broker does not hold rig {msg.rig[:12]}")
-        chunk = data[msg.offset:msg.offset + msg.size]
-        self._send(rid, RigChunk(rig=msg.rig, offset=msg.offset, size=len(chunk), total=len(data)), [chunk])
+        chunk, total = got
+        self._send(rid, RigChunk(rig=msg.rig, offset=msg.offset, size=len(chunk), total=total), [chunk])
 
     def _on_rig_put(self, rid, worker, raw, frames) -> None:
         msg, buffers = framing.decode(frames)
-        if self.store.get(msg.rig) is not None:
-            self.store.uploads.pop((rid, msg.rig), None)
-            return self._send(rid, RigAck(rig=msg.rig, received=msg.total, complete=True))
-        if msg.total > MAX_BUNDLE:
-            return self._error(rid, None, P.BAD_REQUEST, f"a rig bundle may hold at most {MAX_BUNDLE >> 20} MiB")
-        buf = self.store.uploads.setdefault((rid, msg.rig), bytearray())
-        if msg.size and msg.offset != len(buf):
-            return self._error(rid, None, P.BAD_REQUEST, f"rig {msg.rig[:12]}: expected offset {len(buf)}, "
-                                                           f"got {msg.offset}")
-        buf += buffers[0] if msg.size else b""
-        complete = msg.total > 0 and len(buf) >= msg.total
-        if complete:
-            del self.store.uploads[(rid, msg.rig)]
-            try:
-                self.store.add(msg.rig, bytes(buf))
-            except BundleError as e:
-                return self._error(rid, None, P.RIG_CORRUPT, str(e))
-            log.info("rig %s uploaded (%d bytes)", msg.rig[:12], msg.total)
-        self._send(rid, RigAck(rig=msg.rig, received=len(buf), complete=complete))
+        try:
+            received, complete = self.store.put(rid, msg.rig, msg.offset, msg.size, msg.total,
+                                                buffers[0] if msg.size else b"")
+        except RigPutError as e:
+            return self._error(rid, None, e.code, e.message)
+        self._send(rid, RigAck(rig=msg.rig, received=received, complete=complete))
 
     def _on_status(self, rid, worker, raw, frames) -> None:
         self._send(rid, self.status())
