@@ -61,7 +61,7 @@ def test_each_light_package_alone(module):
 
 PURE_RENDERER = ["rigfit_renderer", "rigfit_renderer.naming", "rigfit_renderer.search_space",
                  "rigfit_renderer.geometry", "rigfit_renderer.errors", "rigfit_renderer.worker",
-                 "rigfit_renderer.broker", "rigfit_renderer.rig_cache"]
+                 "rigfit_renderer.broker", "rigfit_renderer.rig_store", "rigfit_renderer.rig_cache"]
 
 
 def test_renderer_pure_parts_do_not_import_bpy():
@@ -79,7 +79,7 @@ def test_renderer_engine_imports_bpy():
 
 
 GATEWAY = ["rigfit_api.main", "rigfit_api.api.routes.jobs", "rigfit_api.api.routes.rigs",
-           "rigfit_api.api.routes.health", "rigfit_api.api.deps", "rigfit_api.api.schemas", "rigfit_api.store",
+           "rigfit_api.api.routes.health", "rigfit_api.api.deps", "rigfit_api.api.schemas", "rigfit_api.api.events", "rigfit_api.store",
            "rigfit_api.uploads", "rigfit_api.errors", "rigfit_api.settings", "rigfit_api.exporter",
            "rigfit_api.registrar", "rigfit_api.serve"]
 HEAVY = ("torch", "cma", "rigfit_trainer", "bpy", "rigfit_renderer")
