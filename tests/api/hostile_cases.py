@@ -53,6 +53,8 @@ RIG_REFUSALS = [
     Case("damaged.fbx", "rig", needles=("damaged.fbx", "could not import"), code="rig_invalid"),
     Case("casefold_rig.zip", "rig", needles=("4 rig files",), code="rig_invalid"),
     Case("outside_lib.blend", "rig", needles=("library.blend", "outside its folder"), code="rig_invalid"),
+    Case("many_bones.blend", "rig", needles=("10000 bones", "limit 5000"), code="rig_invalid"),
+    Case("dense_mesh.blend", "rig", needles=("1002001 vertices", "limit 1000000"), code="rig_invalid"),
 ]
 FRAME_CASES = [
     Case("bomb.png", "frames", needles=("bomb.png", "pixels"), code="image_too_large"),

@@ -29,6 +29,8 @@ SUPPORTED = RIG_EXTENSIONS + (".zip",)
 MAX_ZIP_UNCOMPRESSED = 2 << 30  # 2 GiB in all
 MAX_ZIP_RATIO = 200  # uncompressed / compressed, per entry: more is a zip bomb
 MAX_ZIP_ENTRIES = 10_000
+MAX_BONES = 5_000  # in the chosen armature: a control rig has ~2,500; probing more takes minutes
+MAX_VERTICES = 1_000_000  # deformed by it, all meshes: registration keeps several copies of each in memory
 
 
 @dataclass
@@ -223,7 +225,13 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
         arm = match[0]
     else:
         arm = max(arms, key=lambda a: (_deformed_vertices(a)[1], a.name))
+    if len(arm.data.bones) > MAX_BONES:
+        raise RigImportError(f"armature {arm.name!r} in {src.name} has {len(arm.data.bones)} bones (limit {MAX_BONES}): "
+                             "send the character's own rig, without extra armature data")
     meshes, nverts = _deformed_vertices(arm)
+    if nverts > MAX_VERTICES:
+        raise RigImportError(f"the meshes armature {arm.name!r} deforms in {src.name} have {nverts} vertices "
+                             f"(limit {MAX_VERTICES}): send a lower-resolution version of the character")
     if nverts == 0:
         raise RigImportError(f"armature {arm.name!r} in {src.name} deforms no mesh (no mesh has an Armature "
                              "modifier on it): rigfit needs a skinned character")
