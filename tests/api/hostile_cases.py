@@ -64,6 +64,7 @@ FRAME_CASES = [
     Case("exif_rotated.jpg", "frames", refuse=False),
     Case("growing.mkv", "frames", refuse=False),
     Case("fast_rate.mp4", "frames", needles=("own rate", "1000"), code="frames_invalid"),
+    Case("long.mp4", "frames", needles=("more than", "frames"), code="too_many_frames"),
 ]
 FIELD_CASES = [
     Case("deep_array_options", "field", needles=("deeper than",), status=400, code="bad_options",

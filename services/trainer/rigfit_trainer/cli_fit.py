@@ -9,7 +9,9 @@ Exit 0 when every frame was fitted, 2 when some were not (the others are still w
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,6 +27,7 @@ from .pipeline import FitOutcome, fit_frames
 from .progress_bar import ProgressBar
 
 OUT_EXT = (".json", ".fbx", ".bvh", ".glb", ".gltf", ".blend")
+MAX_FRAMES = 10_000  # the gateway's default max_frames too
 
 
 def _rigfit() -> str:
@@ -71,6 +74,14 @@ def _write(outcome: FitOutcome, reg_dir: Path, out: Path) -> None:
             raise RigfitError(f"export to {out.name} failed: {msg}")
 
 
+def max_frames() -> int:
+    """The most frames one `rigfit fit` takes (RIGFIT_MAX_FRAMES, as the gateway's max_frames; default 10,000)."""
+    try:
+        return max(1, int(os.environ.get("RIGFIT_MAX_FRAMES", MAX_FRAMES)))
+    except ValueError:
+        raise RigfitError("RIGFIT_MAX_FRAMES must be a whole number") from None
+
+
 def _check_timing(fps, start_frame: int, frames: int, fps_what: str, start_what: str) -> None:
     """RigfitError naming the flag when fps or the start frame cannot be exported (animation.timing_problem)."""
     if fps is not None and (why := timing_problem(fps, None)):
@@ -93,7 +104,11 @@ def run_fit(rig: str, frames: list[str], out: str, *, method: str | None = None,
         reg_dir = _registration(Path(rig), stack)
         reg = Registration.load(reg_dir)
         items, video_fps = read_frames(frames, reg.camera.resolution, reg.render.background)
-        items = list(items)
+        limit = max_frames()
+        items = list(itertools.islice(items, limit + 1))  # held in memory: bounded like the gateway's uploads
+        if len(items) > limit:
+            raise RigfitError(f"more than {limit} frames: fit the clip in parts (--start-frame keys each part "
+                              "where it belongs) or raise RIGFIT_MAX_FRAMES")
         if items and all(isinstance(i, FrameError) for i in items):  # nothing to fit: refuse before the pool
             more = f" (and {len(items) - 1} more bad frame(s))" if len(items) > 1 else ""
             raise RigfitError(f"{items[0].message}{more}")
