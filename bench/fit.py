@@ -132,7 +132,7 @@ class RigRun:
         # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
         self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
                                          args.random, args.seed, self.cache,
-                                         args.expressions or (QUICK_EXPRESSIONS if args.quick else None))
+                                         getattr(args, "expressions", None) or (QUICK_EXPRESSIONS if args.quick else None))
         if head is not None:  # every GT also moves the head: seeded, within 30% of the head row's range
             hr = self.space.head_row
             moved = []

@@ -52,7 +52,7 @@ def performance(run: bench_fit.RigRun, frames: int, segment: int, seed: int) -> 
     """The GT u of every frame: neutral, then the rig's GTs in a seeded order, eased between keyframes."""
     space = run.space
     keys = [space.from_pose({b: c.model_dump() for b, c in g.pose.bones.items()}, shape_keys=dict(g.pose.shape_keys))
-            for g in run.gts if g.set != "neutral"]  # neutral is the chain's first key already
+            for g in run.gts if g.set not in ("neutral", "region")]  # keys: expressions, not single regions
     order = np.random.default_rng([seed, 7]).permutation(len(keys))
     chain = [space.neutral()] + [keys[i] for i in order]
     while (len(chain) - 1) * segment < frames:
