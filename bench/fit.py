@@ -130,9 +130,9 @@ class RigRun:
         self.space = ControlSpace(self.reg, key_neutral=key_neutrals(self.reg_dir), head=head)
         self.cache = args.work / "work" / name
         # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
+        keep = getattr(args, "expressions", None) or (QUICK_EXPRESSIONS if args.quick else None)
         self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
-                                         args.random, args.seed, self.cache,
-                                         getattr(args, "expressions", None) or (QUICK_EXPRESSIONS if args.quick else None))
+                                         args.random, args.seed, self.cache, keep)
         if head is not None:  # every GT also moves the head: seeded, within 30% of the head row's range
             hr = self.space.head_row
             moved = []
