@@ -5,36 +5,15 @@ registered once for the module (a real `rigfit register` subprocess)."""
 
 from __future__ import annotations
 
-import io
 import json
-import threading
-import time
-import zipfile
 
-import av
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from rigfit_api.api import events as job_events
-from rigfit_api.main import Retention, create_app
 from api_helpers import assert_error
-from rigfit_api.settings import Settings
-from rigfit_proto.bundle import bundle_id
-
-API = "/api/v1"
-MAX_FRAMES = 6
-MAX_PIXELS = 600 * 600
-MAX_UPLOAD_MB = 4
-MB = 1024 * 1024
-
-
-# -- helpers ---------------------------------------------------------------------------------------------------
-
 from jobs_helpers import (  # noqa: F401 - env is a fixture
-    API, MAX_FRAMES, MAX_PIXELS, MAX_UPLOAD_MB, MB, H, env, jpeg, only_active, parse_sse, png, post_job, result,
-    snapshot, video, zip_bytes,
+    API, MAX_FRAMES, MAX_UPLOAD_MB, MB, H, env, jpeg, parse_sse, png, post_job, snapshot, video, zip_bytes,
 )
 
 
