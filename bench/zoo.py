@@ -42,7 +42,7 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
             "jaw_children", "no_head_name", "no_textures", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
-NO_JAW = {"kaiju"}  # its jaw is `Chin`, found by the variant too; listed here when a rig has none
+NO_JAW = {"kaiju"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the head
 
 
 def variant_file(rig: str, variant: str, work: Path) -> Path:
