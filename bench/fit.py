@@ -212,9 +212,9 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
     if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
         init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
         extra = 1
-    res = method_for(method, dict(run.args.method_options), run.reg, run.reg_dir).fit(target, run.space, render,
-                                                                                      budget, init=init)
-    return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
+    m = method_for(method, dict(run.args.method_options), run.reg, run.reg_dir)
+    res = m.fit(target, run.space, render, budget, init=init)
+    return {"start_gain": getattr(m, "start_gain", None), "pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
             "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations),
             "start": "encoder" if run.encoder is not None else "neutral"}
 

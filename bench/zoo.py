@@ -101,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=None, help=f"comma list of {','.join(VARIANTS)}")
     ap.add_argument("--kinds", default=None)
     ap.add_argument("--random", type=int, default=None)
+    ap.add_argument("--method-options", default=None, help="JSON options for the method (bench/fit.py)")
+    ap.add_argument("--expressions", default=None, help="comma list: fit only these GTs (e.g. neutral)")
     ap.add_argument("--work", type=Path, default=REPO / "var/zoo")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
@@ -132,6 +134,11 @@ def main(argv=None) -> int:
             else:  # a variant: the medium region GTs and the neutral frame, clean and degraded (compared with base)
                 argv_fit += ["--kinds", ",".join(k for k in kinds.split(",") if k != "warped") or kinds,
                              "--expressions", ",".join(f"{r}-medium" for r, _ in targets.REGIONS)]
+            if a.expressions:
+                argv_fit = [x for i, x in enumerate(argv_fit) if x != "--expressions" and
+                            (i == 0 or argv_fit[i - 1] != "--expressions")] + ["--expressions", a.expressions]
+            if a.method_options:
+                argv_fit += ["--method-options", a.method_options]
             if a.quick:
                 argv_fit.append("--quick")
             try:

@@ -94,6 +94,7 @@ DEFAULTS = {
     "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
     "frame_agree": 0.6,  # share of the points whose flow agrees on one shift for it to be the frame's (0: off)
     "frame_tol": 0.75,  # px: a point agrees with a shift when its flow is this close to it
+    "keep_start": 0.0,  # from neutral: a fit explaining less than this fraction more than the start does: the start
     "prealign": 0.5,  # below this share of visible solve points with a usable flow: align the image first (0: off)
 }
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
@@ -114,7 +115,7 @@ class Method:
             if not o[k] > 0:
                 raise ValueError(f"{k} must be > 0, got {o[k]!r}")
         for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "warm_min_gain",
-                  "head_sim_prior", "frame_agree", "frame_tol", "prealign"):
+                  "head_sim_prior", "frame_agree", "frame_tol", "prealign", "keep_start"):
             if not o[k] >= 0:
                 raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
         if o["fb_tol"] is not None and o["fb_tol"] < 0:
@@ -314,9 +315,12 @@ class Method:
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
+        start_img = []
 
         def view_of(u, sim):  # (view image, its pixel loss): the render at u moved by the similarity
             (img,) = tracker.render([u])
+            if not start_img:
+                start_img.append(img)
             tracker.iterations += 1
             view = s.warp(img, sim)
             loss = pixel_loss(prepare(view), goal)
@@ -331,7 +335,22 @@ class Method:
             # the flow followed little of the face: the motion may be too large for it. A second descent starts
             # from the image aligned onto the target; the better of the two (by pixel loss) is the fit
             why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False)[0]
+        self._keep_start(s, tracker, goal, u0, start_img, warm)
         return tracker.result(why)
+
+    def _keep_start(self, s: FlowSetup, tracker: Tracker, goal: np.ndarray, u0: np.ndarray, start_img: list,
+                    warm: bool) -> None:
+        """The start pose under the fit's similarity is a candidate too: a face change must explain more of the
+        frame than the similarity alone does. From neutral, one that lowers that loss by less than `keep_start`
+        (a fraction) is noise and the start is returned (`self.start_gain`: the fraction, None without one)."""
+        self.start_gain = None
+        if not start_img or tracker.best_u is None:
+            return
+        view = s.warp(start_img[0], self.similarity)
+        loss = pixel_loss(prepare(view), goal)
+        self.start_gain = float((loss - tracker.best_loss) / max(loss, 1e-12))
+        if not warm and self.start_gain < float(self.options["keep_start"]):
+            tracker.best_u, tracker.best_loss, tracker.best_image = np.array(u0, copy=True), float(loss), view
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
