@@ -10,21 +10,17 @@ waits and turns a child killed by a signal into the one-line `rigfit: error: <wh
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
 import sys
 from collections.abc import Callable
 
+from rigfit_proto.children import die_with_parent
 from rigfit_proto.errors import ERROR_PREFIX, crash_message
-
-_PR_SET_PDEATHSIG = 1
 
 
 def _die_with_parent(parent: int) -> None:
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux: the child may outlive a killed parent
+    if not die_with_parent(signal.SIGKILL):  # not Linux: the child may outlive a killed parent
         return
     if os.getppid() != parent:  # the parent died before prctl took effect
         os._exit(1)

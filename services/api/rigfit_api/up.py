@@ -11,9 +11,9 @@ SQLite store in DATA:
 
 On a data directory whose store has no key yet, a key named "default" is created and printed (stdout, once).
 When GET /health answers, the URL is printed (stdout). Children's output goes to stderr, each line prefixed
-with the child's name. Supervision: a renderer or the trainer that exits is restarted with a backoff (1 s,
-doubling to 30 s; back to 1 s after it ran 30 s); the broker or the api exiting stops everything with a
-one-line error (exit 1). Ctrl-C / SIGTERM stops the api, then the trainer (it requeues its frame in flight),
+with the child's name. Supervision (rigfit_proto.children, shared with the embedded pool): a renderer or the
+trainer that exits is restarted with a backoff (1 s, doubling to 30 s; back to 1 s after it ran 30 s); the
+broker or the api exiting stops everything with a one-line error (exit 1). Ctrl-C / SIGTERM stops the api, then the trainer (it requeues its frame in flight),
 then the renderers, then the broker, each SIGTERM with a timeout, then SIGKILL; exit 0. A second Ctrl-C
 kills what is left at once. Children are in their own session (the terminal's Ctrl-C reaches only `up`, which
 stops them in order) and get SIGTERM if `up` itself dies (Linux PR_SET_PDEATHSIG). Renderers and trainers
@@ -22,12 +22,10 @@ run at nice +5 (BATCH_NICE), so on a busy machine the gateway and the broker sti
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -36,18 +34,19 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rigfit_proto.children import Backoff, Child, ChildSpec, echo, exit_text, stop, watch
 from rigfit_proto.errors import RigfitError
 
 log = logging.getLogger("rigfit.up")
 
 BROKER_START_S = 30.0
 HEALTH_START_S = 240.0
-BACKOFF_MAX_S = 30.0
-STABLE_S = 30.0
+RESTART = Backoff(first_s=1.0, max_s=30.0, stable_s=30.0)  # renderers and trainers
 STOP_TIMEOUT_S = {"api": 15.0, "trainer": 30.0, "renderer": 10.0, "broker": 5.0}
+STOP_ORDER = ("api", "trainer", "renderer", "broker")
 CHILD_ENV_DROP = ("RIGFIT_DATABASE", "RIGFIT_CURVE_DIR", "RIGFIT_BROKER", "RIGFIT_CONNECT", "RIGFIT_BIND",
                   "RIGFIT_DATA", "RIGFIT_HOST", "RIGFIT_PORT")
-_out_lock = threading.Lock()
+BATCH_NICE = 5  # renderers and trainers yield the CPU to the gateway and broker (answers stay quick under load)
 
 
 def _free_port() -> int:
@@ -56,65 +55,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rc(rc: int) -> str:
-    if rc < 0:
-        with contextlib.suppress(ValueError):
-            return f"signal {signal.Signals(-rc).name}"
-        return f"signal {-rc}"
-    return f"code {rc}"
-
-
-def _emit(line: str) -> None:
-    with _out_lock:
-        try:
-            sys.stderr.write(line)
-            sys.stderr.flush()
-        except (OSError, ValueError):
-            pass
-
-
 def _say(text: str) -> None:
     """A line for the user on stdout (the key, the URL)."""
     try:
         print(text, flush=True)
     except (OSError, ValueError):
         pass
-
-
-BATCH_NICE = 5  # renderers and trainers yield the CPU to the gateway and broker (answers stay quick under load)
-
-
-def _batch_child() -> None:  # runs in a renderer / trainer between fork and exec
-    _pdeathsig()
-    with contextlib.suppress(OSError):
-        os.nice(BATCH_NICE)
-
-
-def _pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 - not Linux: children just outlive a killed `up`
-        pass
-
-
-@dataclass
-class Child:
-    name: str
-    args: list[str]
-    critical: bool  # its exit stops the whole stack
-    kind: str
-    proc: subprocess.Popen | None = None
-    started_at: float = 0.0
-    restart_at: float | None = None
-    backoff: float = 1.0
-    restarts: int = 0
-    pump: threading.Thread | None = None
-    width: int = 10
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
 
 
 @dataclass
@@ -128,6 +74,7 @@ class Stack:
     debug: bool = False
     verbose: bool = False
     children: list[Child] = field(default_factory=list)
+    kinds: dict[str, str] = field(default_factory=dict)  # child name -> broker | renderer | trainer | api
     stop: threading.Event = field(default_factory=threading.Event)
     hurry: threading.Event = field(default_factory=threading.Event)
 
@@ -138,113 +85,57 @@ class Stack:
         self.env["PYTHONUNBUFFERED"] = "1"
         flags = (["--debug"] if self.debug else [])
         data = str(self.data)
-        kids = [Child("broker", ["broker", "--bind", self.broker, *flags], True, "broker")]
+        kids = [("broker", "broker", ["broker", "--bind", self.broker, *flags])]
         for i in range(1, self.workers + 1):
-            kids.append(Child(f"renderer-{i}", ["renderer", "--connect", self.broker, *flags,
-                                                *(["--verbose"] if self.verbose else [])], False, "renderer"))
+            kids.append((f"renderer-{i}", "renderer", ["renderer", "--connect", self.broker, *flags,
+                                                       *(["--verbose"] if self.verbose else [])]))
         for i in range(1, self.trainers + 1):  # one frame per trainer at a time: more trainers keep more workers busy
-            kids.append(Child("trainer" if self.trainers == 1 else f"trainer-{i}",
-                              ["trainer", "--broker", self.broker, "--data", data, "--lease-s", str(self.lease_s),
-                               *flags], False, "trainer"))
-        kids.append(Child("api", ["api", "--host", self.host, "--port", str(self.port), "--broker", self.broker,
-                                  "--data", data, *flags], True, "api"))
-        width = max(len(c.name) for c in kids)
-        for c in kids:
-            c.width = width
-        self.children = kids
+            kids.append(("trainer" if self.trainers == 1 else f"trainer-{i}", "trainer",
+                         ["trainer", "--broker", self.broker, "--data", data, "--lease-s", str(self.lease_s), *flags]))
+        kids.append(("api", "api", ["api", "--host", self.host, "--port", str(self.port), "--broker", self.broker,
+                                    "--data", data, *flags]))
+        width = max(len(name) for name, _, _ in kids)
+        for name, kind, args in kids:
+            batch = kind in ("renderer", "trainer")
+            self.children.append(Child(ChildSpec(
+                name=name, argv=self._command(args), env=self.env, echo_prefix=f"{name:<{width}} | ",
+                nice=BATCH_NICE if batch else 0, new_session=True, restart=RESTART if batch else None)))
+            self.kinds[name] = kind
 
     # -- children ---------------------------------------------------------------------------------
-    def _command(self, child: Child) -> list[str]:
+    def _command(self, args: list[str]) -> list[str]:
         if self.cli.is_file():
-            return [str(self.cli), *child.args]
-        return [sys.executable, "-m", "rigfit_api.cli", *child.args]
+            return [str(self.cli), *args]
+        return [sys.executable, "-m", "rigfit_api.cli", *args]
 
     def spawn(self, child: Child) -> None:
-        child.proc = subprocess.Popen(self._command(child), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, env=self.env, start_new_session=True,
-                                      preexec_fn=(_batch_child if child.kind in ("renderer", "trainer") else _pdeathsig)
-                                      if sys.platform.startswith("linux") else None)
-        child.started_at, child.restart_at = time.monotonic(), None
-        child.pump = threading.Thread(target=self._pump, args=(child, child.proc), name=f"out-{child.name}",
-                                      daemon=True)
-        child.pump.start()
-        log.debug("started %s (pid %d): %s", child.name, child.proc.pid, " ".join(child.args))
-
-    def _pump(self, child: Child, proc: subprocess.Popen) -> None:
-        prefix = f"{child.name:<{child.width}} | "
-        with contextlib.suppress(OSError, ValueError):
-            for raw in proc.stdout:
-                _emit(prefix + raw.decode(errors="replace").rstrip("\r\n") + "\n")
-        with contextlib.suppress(OSError):
-            proc.stdout.close()
+        child.start()
+        log.debug("started %s (pid %d): %s", child.name, child.pid, " ".join(child.spec.argv))
 
     def by_kind(self, kind: str) -> list[Child]:
-        return [c for c in self.children if c.kind == kind]
-
-    def _died(self, child: Child) -> None:
-        """A child exited: for a restartable one, schedule the restart (with backoff)."""
-        rc = child.proc.returncode
-        if child.pump is not None:
-            child.pump.join(2)  # its last words first
-        now = time.monotonic()
-        if now - child.started_at >= STABLE_S:
-            child.backoff = 1.0
-        delay = child.backoff
-        child.backoff = min(2 * child.backoff, BACKOFF_MAX_S)
-        child.restarts += 1
-        log.warning("%s (pid %d) exited with %s: restarting it in %.0f s (restart %d)", child.name,
-                    child.proc.pid, _rc(rc), delay, child.restarts)
-        child.proc, child.restart_at = None, now + delay
+        return [c for c in self.children if self.kinds[c.name] == kind]
 
     def check(self) -> str | None:
-        """One supervision pass; returns why the stack must stop (a critical child exited), else None."""
-        for child in self.children:
-            if child.proc is None:
-                if child.restart_at is not None and time.monotonic() >= child.restart_at and not self.stop.is_set():
-                    self.spawn(child)
-                continue
-            rc = child.proc.poll()
-            if rc is None:
-                continue
-            if child.critical:
-                if child.pump is not None:
-                    child.pump.join(2)
-                what = "the gateway (api)" if child.kind == "api" else "the render broker"
-                return f"{what} exited with {_rc(rc)}: stopping everything (its output above says why)"
-            self._died(child)
-        return None
+        """One supervision pass; returns why the stack must stop (the broker or the api exited), else None."""
+        got = watch(self.children, log, restarting=not self.stop.is_set())
+        if got is None:
+            return None
+        child, rc = got
+        what = "the gateway (api)" if self.kinds[child.name] == "api" else "the render broker"
+        return f"{what} exited with {exit_text(rc)}: stopping everything (its output above says why)"
 
     def _signal(self, sig, _frame) -> None:
         if self.stop.is_set():
             self.hurry.set()
-            _emit(f"rigfit up: {signal.Signals(sig).name} again: killing what is left\n")
+            echo(f"rigfit up: {signal.Signals(sig).name} again: killing what is left\n")
         else:
-            _emit(f"rigfit up: {signal.Signals(sig).name}: stopping (Ctrl-C again to kill at once)\n")
+            echo(f"rigfit up: {signal.Signals(sig).name}: stopping (Ctrl-C again to kill at once)\n")
         self.stop.set()
 
     def shutdown(self) -> None:
         """api, then trainer, then renderers, then broker: SIGTERM, wait, SIGKILL."""
-        for kind in ("api", "trainer", "renderer", "broker"):
-            group = [c for c in self.by_kind(kind) if c.alive()]
-            for c in group:
-                with contextlib.suppress(ProcessLookupError):
-                    c.proc.send_signal(signal.SIGKILL if self.hurry.is_set() else signal.SIGTERM)
-            deadline = time.monotonic() + STOP_TIMEOUT_S[kind]
-            for c in group:
-                while c.proc.poll() is None and time.monotonic() < deadline and not self.hurry.is_set():
-                    time.sleep(0.05)
-                if c.proc.poll() is None:
-                    if not self.hurry.is_set():
-                        log.warning("%s (pid %d) did not stop in %.0f s: killing it", c.name, c.proc.pid,
-                                    STOP_TIMEOUT_S[kind])
-                    with contextlib.suppress(ProcessLookupError):
-                        c.proc.kill()
-                    c.proc.wait()
-                elif c.proc.returncode not in (0, -signal.SIGTERM):
-                    log.info("%s exited with %s", c.name, _rc(c.proc.returncode))
-        for c in self.children:
-            if c.pump is not None:
-                c.pump.join(2)
+        for kind in STOP_ORDER:
+            stop(self.by_kind(kind), STOP_TIMEOUT_S[kind], log, hurry=self.hurry)
 
     # -- startup ----------------------------------------------------------------------------------
     def _wait(self, ready, timeout_s: float, what: str) -> None:

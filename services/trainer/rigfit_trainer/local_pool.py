@@ -1,8 +1,9 @@
 """The embedded render pool: a broker and N render workers on this machine, as child processes.
 
-`rigfit fit` without --broker and `rigfit up` use this; they talk to it with exactly the same
+`rigfit fit` and `rigfit prepare` without --broker use this; they talk to it with exactly the same
 RenderPool client as to a remote pool (one code path). The children are the real services
-(`rigfit broker`, `rigfit renderer`) bound to loopback; a supervisor thread restarts a worker that dies.
+(`rigfit broker`, `rigfit renderer`) bound to loopback, started and stopped through rigfit_proto.children
+(they die with this process); a supervisor thread restarts a worker that dies.
 
     with LocalPool(workers=2) as local:
         with local.client() as pool:
@@ -14,16 +15,18 @@ from __future__ import annotations
 
 import logging
 import socket
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 
+from rigfit_proto.children import Backoff, Child, ChildSpec, exit_text, stop, watch
 from rigfit_proto.client import RenderPool, RenderPoolError
 from rigfit_proto.errors import RigfitError
 
 log = logging.getLogger("rigfit.local_pool")
+RESTART = Backoff(first_s=0.0, max_s=0.0)  # a dead worker is replaced at the next pass (0.2 s)
+STOP_TIMEOUT_S = 15.0
 
 
 def _free_port() -> int:
@@ -37,6 +40,9 @@ class LocalPoolError(RigfitError):
 
 
 class LocalPool:
+    """`broker` and `workers` are rigfit_proto.children.Child (pid, poll()); `restarts` counts replaced workers.
+    With `log_dir`, each child's output is appended to DIR/<name>.log, else dropped."""
+
     def __init__(self, workers: int = 2, *, heartbeat_s: float = 1.0, cache_dir: str | Path | None = None,
                  log_dir: str | Path | None = None, start_timeout_s: float = 120.0, restart: bool = True):
         if workers < 1:
@@ -44,36 +50,34 @@ class LocalPool:
         self.n, self.heartbeat_s, self.restart = workers, heartbeat_s, restart
         self.cache_dir, self.log_dir, self.start_timeout_s = cache_dir, log_dir, start_timeout_s
         self.address = f"tcp://127.0.0.1:{_free_port()}"
-        self.broker: subprocess.Popen | None = None
-        self.workers: list[subprocess.Popen] = []
-        self.restarts = 0
+        cli = str(Path(sys.executable).parent / "rigfit")
+        beat = ["--heartbeat", str(heartbeat_s)]
+        self.broker = Child(self._spec("broker", [cli, "broker", "--bind", self.address, *beat], None))
+        cache = ["--cache", str(cache_dir)] if cache_dir else []
+        self.workers = [Child(self._spec(f"renderer-{i}", [cli, "renderer", "--connect", self.address, *beat, *cache],
+                                         RESTART if restart else None)) for i in range(workers)]
         self._stop = threading.Event()
         self._supervisor: threading.Thread | None = None
-        self._cli = str(Path(sys.executable).parent / "rigfit")
 
-    def _spawn(self, *args: str, name: str) -> subprocess.Popen:
-        out = subprocess.DEVNULL
-        if self.log_dir:
-            Path(self.log_dir).mkdir(parents=True, exist_ok=True)
-            out = open(Path(self.log_dir) / f"{name}.log", "ab")  # noqa: SIM115 - owned by the child
-        return subprocess.Popen([self._cli, *args], stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    def _spec(self, name: str, argv: list[str], restart: Backoff | None) -> ChildSpec:
+        logs = Path(self.log_dir) / f"{name}.log" if self.log_dir else None
+        return ChildSpec(name=name, argv=argv, log_file=logs, restart=restart)
 
-    def _spawn_worker(self, i: int) -> subprocess.Popen:
-        args = ["renderer", "--connect", self.address, "--heartbeat", str(self.heartbeat_s)]
-        if self.cache_dir:
-            args += ["--cache", str(self.cache_dir)]
-        return self._spawn(*args, name=f"renderer-{i}")
+    @property
+    def restarts(self) -> int:
+        return sum(w.restarts for w in self.workers)
 
     def start(self) -> "LocalPool":
-        self.broker = self._spawn("broker", "--bind", self.address, "--heartbeat", str(self.heartbeat_s), name="broker")
-        self.workers = [self._spawn_worker(i) for i in range(self.n)]
+        self.broker.start()
+        for w in self.workers:
+            w.start()
         deadline = time.monotonic() + self.start_timeout_s
         with self.client(timeout_s=2.0) as pool:
             while True:
-                dead = [p for p in (self.broker, *self.workers) if p.poll() is not None]
+                dead = [c for c in (self.broker, *self.workers) if c.poll() is not None]
                 if dead:
                     self.stop()
-                    raise LocalPoolError(f"a render-pool process exited at start (code {dead[0].returncode}); "
+                    raise LocalPoolError(f"a render-pool process exited at start ({exit_text(dead[0].poll())}); "
                                          "run it with --verbose or set log_dir to see why")
                 try:
                     if pool.status(timeout_s=1.0).workers >= self.n:
@@ -85,7 +89,7 @@ class LocalPool:
                     raise LocalPoolError(f"{self.n} render workers were not ready in {self.start_timeout_s:.0f} s")
                 time.sleep(0.1)
         if self.restart:
-            self._supervisor = threading.Thread(target=self._supervise, daemon=True)
+            self._supervisor = threading.Thread(target=self._supervise, name="local-pool", daemon=True)
             self._supervisor.start()
         log.info("embedded render pool on %s with %d workers", self.address, self.n)
         return self
@@ -93,31 +97,18 @@ class LocalPool:
     def _supervise(self) -> None:
         """Never trust a worker to stay alive: restart the ones that exit (the broker re-sends their work)."""
         while not self._stop.wait(0.2):
-            for i, p in enumerate(self.workers):
-                if p.poll() is not None and not self._stop.is_set():
-                    log.warning("render worker %d (pid %d) exited with %s: restarting it", i, p.pid, p.returncode)
-                    self.workers[i] = self._spawn_worker(i)
-                    self.restarts += 1
+            watch(self.workers, log, restarting=not self._stop.is_set())
 
     def client(self, **kwargs) -> RenderPool:
         """A RenderPool on this pool (the caller closes it)."""
         return RenderPool(self.address, **kwargs)
 
     def stop(self) -> None:
+        """Workers and broker together: SIGTERM, up to 15 s, then SIGKILL."""
         self._stop.set()
         if self._supervisor is not None:
             self._supervisor.join(5)
-        for p in [*self.workers, self.broker]:
-            if p is not None and p.poll() is None:
-                p.terminate()
-        for p in [*self.workers, self.broker]:
-            if p is None:
-                continue
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+        stop([*self.workers, self.broker], STOP_TIMEOUT_S, log)
 
     def __enter__(self) -> "LocalPool":
         return self.start()
