@@ -1,19 +1,20 @@
-"""Rig registration: rig file -> registration folder (registration.json, neutral.png, impact maps).
+"""Rig registration: rig file -> registration folder (registration.json, neutral.png, impact maps, scene.blend).
 
-Steps: import (scripts off) -> head bone -> candidate bones below it -> probe the evaluated mesh for
-controls -> facing -> face camera -> render settings (a baked skin pattern for untextured rigs,
-skin_pattern.py) -> save `scene.blend` -> reopen it through the
-render engine (the one image path) -> neutral.png and impact maps -> registration.json.
+`register_rig` reads as its steps, each a function below with its contract, passing small dataclasses:
+import -> armature & meshes (`Loaded`) -> head (`Head`) -> controls (`controls.Probed`, candidates by name,
+then probing) -> camera/framing (`Framing`) -> textures/skin pattern (`RenderSettings`) -> the document
+(`Registration`) -> `scene.blend` -> reopen it through the render engine (the one image path) -> rig model
+export -> neutral.png, impact and influence maps -> registration.json.
 Contract: the folder is self-contained: a render worker needs nothing else.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import re
 import tempfile
 import time
+from dataclasses import dataclass
 from difflib import get_close_matches
 from pathlib import Path
 
@@ -23,21 +24,77 @@ import numpy as np
 from rigfit_proto.errors import scrub_paths, untraced
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import (
-    Camera, Channels, ExcludedBone, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, RigModelCheck, SearchSpace, ShapeKey,
-    SkinPattern,
+    Camera, FacialControl, ImpactNode, Registration, RenderSettings, RigInfo, RigModelCheck, ShapeKey, SkinPattern,
 )
 
-from . import geometry, naming, search_space, skin_pattern, structure, textures
+from . import controls as ctl
+from . import geometry, naming, skin_pattern, structure, textures
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
-from .impact import impact_filename, render_vertex_maps
 from .images import write_png
-from .importer import import_rig
-from .probe import probe_bones
+from .impact import render_vertex_maps
+from .importer import ImportedRig, import_rig
 from .rigdata import bone_tree, evaluated_positions, mesh_weights, own_weight, subtree_weight
 
 log = logging.getLogger("rigfit.renderer.registration")
-MOVE_TOL = 1e-4  # of the face height: smaller displacements are numerical noise
+
+
+@dataclass
+class Loaded:
+    """The imported rig in the scene: armature object, skinned meshes, bone tree, weights (and the bones that
+    carry any), the evaluated vertex positions at the neutral pose, and the warnings so far (in order)."""
+    rig: ImportedRig
+    arm: bpy.types.Object
+    meshes: list[str]
+    tree: naming.BoneTree
+    weights: list
+    weighted: set[str]
+    base: np.ndarray
+    warnings: list[str]
+
+
+@dataclass
+class Head:
+    """The head bone and the face region: the vertices it and the bones below it move (hair left out)."""
+    bone: str
+    points: np.ndarray
+    height: float
+
+
+@dataclass
+class Framing:
+    """Which world axis the face points to and the orthographic camera framed on the head region."""
+    forward: str
+    camera: Camera
+
+
+def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
+                 head_bone: str | None = None, include: str | None = None, exclude: str | None = None,
+                 resolution: int = 256) -> Registration:
+    """Register a rig into `out_dir` (created). Raises RigImportError / RegistrationError on bad input."""
+    out = Path(out_dir)
+    inc, exc = _compile(include, "--include"), _compile(exclude, "--exclude")
+    with tempfile.TemporaryDirectory(prefix="rigfit-import-") as tmp:
+        rig = load(rig_path, tmp, armature, head_bone)
+        head = find_head(rig, head_bone)
+        probed = ctl.probe_controls(rig.arm, rig.meshes, rig.tree, rig.weighted, rig.base, head.height,
+                                    *ctl.candidates(rig.tree, head.bone, inc, exc))
+        framing = frame(rig, head, probed, resolution)
+        facial = ctl.facial_controls(rig.arm, rig.tree, rig.weights, head.height, probed)
+        if not facial:
+            rig.warnings.append(f"no facial controls found below {head.bone!r}: only head motion can be fitted "
+                                "(pass --include REGEX or --head-bone NAME if the face has bones elsewhere)")
+        shape_keys = find_shape_keys(rig.meshes)
+        settings = prepare_surfaces(rig, head)
+        reg = document(rig_path, rig, head, probed, framing, facial, shape_keys, settings)
+        save_scene(out, reg)
+    engine = BlenderEngine()
+    engine.load(out)
+    export_rig_model(out, reg)
+    render_maps(out, engine, rig, probed, facial)
+    for w in reg.warnings:
+        log.warning("%s", w)
+    return reg
 
 
 def _compile(pattern: str | None, flag: str) -> re.Pattern[str] | None:
@@ -49,64 +106,44 @@ def _compile(pattern: str | None, flag: str) -> re.Pattern[str] | None:
         raise RegistrationError(f"{flag} {pattern!r} is not a valid regular expression: {e}") from None
 
 
-def _to_quaternion(arm: bpy.types.Object) -> None:
-    """Pose bones to rotation mode QUATERNION, keeping their orientation (the pose format's mode)."""
+def load(rig_path: str | Path, tmp: str, armature: str | None, head_bone: str | None) -> Loaded:
+    """Import the rig into an empty scene (importer.py: scripts off, animation detached), pose bones to
+    QUATERNION keeping their orientation, read the tree and weights. A --head-bone that names no bone is a
+    RegistrationError with the closest names."""
+    rig = import_rig(rig_path, tmp, armature)
+    arm = rig.armature_object
     for pb in arm.pose.bones:
         if pb.rotation_mode != "QUATERNION":
             pb.rotation_mode = "QUATERNION"  # Blender converts the stored rotation
+    tree = bone_tree(arm)
+    meshes = rig.skinned_meshes
+    weights = mesh_weights(arm, meshes)
+    weighted = {b for mw in weights for i, b in enumerate(mw.bones) if mw.weights[:, i].max() > 0}
+    if head_bone is not None and head_bone not in tree.parent:
+        close = get_close_matches(head_bone, list(tree.parent), n=3)
+        raise RegistrationError(f"no bone named {head_bone!r} in armature {arm.name!r}"
+                                + (f"; did you mean {', '.join(close)}?" if close else ""))
+    return Loaded(rig, arm, meshes, tree, weights, weighted, evaluated_positions(meshes), list(rig.warnings))
 
 
-def _limits(pb: bpy.types.PoseBone) -> tuple[list, list]:
-    """LIMIT_LOCATION / LIMIT_ROTATION constraints in LOCAL space, as deltas from the neutral channels."""
-    loc: list = [None, None, None]
-    rot: list = [None, None, None]
-    euler = pb.rotation_quaternion.to_euler("XYZ")
-    for c in pb.constraints:
-        if c.mute or c.influence < 1.0 or getattr(c, "owner_space", "LOCAL") != "LOCAL":
-            continue
-        for i, ax in enumerate("xyz"):
-            if c.type == "LIMIT_LOCATION":
-                lo = getattr(c, f"min_{ax}") - pb.location[i] if getattr(c, f"use_min_{ax}") else -math.inf
-                hi = getattr(c, f"max_{ax}") - pb.location[i] if getattr(c, f"use_max_{ax}") else math.inf
-                loc[i] = (lo, hi)
-            elif c.type == "LIMIT_ROTATION" and getattr(c, f"use_limit_{ax}"):
-                rot[i] = (math.degrees(getattr(c, f"min_{ax}") - euler[i]), math.degrees(getattr(c, f"max_{ax}") - euler[i]))
-    return loc, rot
+def find_head(rig: Loaded, head_bone: str | None) -> Head:
+    """The head bone (`head_bone`, else by name, else by structure with a warning) and the face region: the
+    vertices at least half weighted to it and the non-hair bones below it (any weight when none is)."""
+    head = head_bone or _head_by_name_or_structure(rig)
+    below = rig.tree.descendants(head)
+    region_w = subtree_weight(rig.weights, {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")})
+    region = region_w >= 0.5 if (region_w >= 0.5).any() else region_w > 0
+    if not region.any():
+        raise RegistrationError(f"head bone {head!r} and the bones below it deform no vertices: "
+                                "pass the right --head-bone")
+    points = rig.base[region]
+    return Head(head, points, float(np.ptp(points, axis=0).max()))
 
 
-_FOLLOW_TYPES = {"COPY_TRANSFORMS", "COPY_LOCATION", "COPY_ROTATION", "COPY_SCALE", "STRETCH_TO", "DAMPED_TRACK",
-                 "TRACK_TO", "LOCKED_TRACK", "CHILD_OF", "IK", "ARMATURE", "SPLINE_IK", "TRANSFORM"}
-
-
-def _follows_bones(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> bool:
-    """True when an active constraint makes the bone follow another bone of the same rig."""
-    for c in pb.constraints:
-        if c.mute or c.influence == 0 or c.type not in _FOLLOW_TYPES:
-            continue
-        targets = [t.target for t in c.targets] if c.type == "ARMATURE" else [getattr(c, "target", None)]
-        if any(t == arm for t in targets):
-            return True
-    return False
-
-
-def _location_scale(arm: bpy.types.Object, pb: bpy.types.PoseBone) -> float:
-    """World metres per unit of the bone's own location channel at the current pose: the armature object's
-    scale, its parents' (an empty above it) and the bone chain's scales, as Blender applies them."""
-    m = (arm.matrix_world @ pb.matrix @ pb.matrix_basis.inverted()).to_3x3()
-    s = float(np.cbrt(abs(m.determinant())))
-    return s if s > 1e-12 else 1.0
-
-
-def _hide_helpers(arm: bpy.types.Object, meshes: list[str]) -> None:
-    """Unskinned meshes not attached to the armature (the glTF importer's Icosphere) stay out of renders."""
-    for o in bpy.data.objects:
-        if o.type == "MESH" and o.name not in meshes and o.parent != arm:
-            o.hide_render = True
-
-
-def _find_head(tree: naming.BoneTree, weighted: set[str], weights: list, base: np.ndarray, warnings: list[str]) -> str:
-    """The head bone: by name across naming schemes; when no name qualifies (or the named one deforms nothing
-    below it), by structure (structure.py), with a warning naming the bone chosen."""
+def _head_by_name_or_structure(rig: Loaded) -> str:
+    """By name across naming schemes; when no name qualifies (or the named one deforms nothing below it), by
+    structure (structure.py), with a warning naming the bone chosen."""
+    tree, weighted, weights, base = rig.tree, rig.weighted, rig.weights, rig.base
     try:
         head = naming.detect_head_bone(tree, weighted)
         if any(d in weighted for d in tree.descendants(head)) or head in weighted:
@@ -125,9 +162,61 @@ def _find_head(tree: naming.BoneTree, weighted: set[str], weights: list, base: n
             "no head bone found by name (tried head, Head, mHead, DEF-head, DEF-spine.006, mixamorig:Head, "
             "J_Bip_C_Head, ...) nor by structure (no bone carries a group of weighted bones): "
             "pass --head-bone NAME") from None
-    warnings.append(f"no bone is named like a head: took {head!r}, the bone that carries the face's bones "
-                    "(pass --head-bone NAME if wrong)")
+    rig.warnings.append(f"no bone is named like a head: took {head!r}, the bone that carries the face's bones "
+                        "(pass --head-bone NAME if wrong)")
     return head
+
+
+def frame(rig: Loaded, head: Head, probed: ctl.Probed, resolution: int) -> Framing:
+    """Facing from the head joint toward what the controls move (-Y with a warning when unclear) and an
+    orthographic square camera of `resolution` pixels framed on the head region."""
+    origin = np.array(rig.arm.matrix_world @ rig.arm.pose.bones[head.bone].head)
+    mask = probed.face_mask
+    forward, conf = geometry.facing_axis(head.points, rig.base[mask], probed.face_move[mask], origin)
+    if conf < 0.05:
+        rig.warnings.append("could not tell which way the face points; assumed -Y (edit forward_axis and camera "
+                            "in registration.json if wrong)")
+    matrix, ortho, clip = geometry.frame_ortho(head.points, forward)
+    return Framing(forward, Camera(type="ORTHO", matrix_world=matrix, ortho_scale=ortho, clip=clip,
+                                   resolution=(resolution, resolution)))
+
+
+def find_shape_keys(meshes: list[str]) -> list[ShapeKey]:
+    """Every shape key of the skinned meshes but each mesh's basis, with its slider range."""
+    return [ShapeKey(mesh=m, name=kb.name, range=(kb.slider_min, kb.slider_max))
+            for m in meshes if bpy.data.objects[m].data.shape_keys
+            for kb in bpy.data.objects[m].data.shape_keys.key_blocks[1:]]
+
+
+def prepare_surfaces(rig: Loaded, head: Head) -> RenderSettings:
+    """Textures and skin: missing images leave their materials (one warning naming them), Workbench settings
+    from the materials, helper meshes hidden; a rig without image textures gets the baked skin pattern."""
+    if missing := textures.drop_missing_images(rig.meshes):
+        rig.warnings.append(textures.missing_warning(missing))
+    settings = textures.render_settings(rig.meshes)
+    for o in bpy.data.objects:  # unskinned meshes not attached to the armature (the glTF importer's Icosphere)
+        if o.type == "MESH" and o.name not in rig.meshes and o.parent != rig.arm:
+            o.hide_render = True
+    if settings.color_type == "MATERIAL":  # no image texture: a baked skin pattern flow can follow
+        shown = [o.name for o in bpy.data.objects if o.type == "MESH" and not o.hide_render]
+        settings.skin_pattern = SkinPattern(**skin_pattern.apply(shown, head.height))
+        settings.color_type = "VERTEX"
+    return settings
+
+
+def document(rig_path: str | Path, rig: Loaded, head: Head, probed: ctl.Probed, framing: Framing,
+             facial: list[FacialControl], shape_keys: list[ShapeKey], settings: RenderSettings) -> Registration:
+    """The registration document (rig_model still None): everything the steps found, the warnings so far."""
+    arm = rig.arm
+    return Registration(
+        rig=RigInfo(file=Path(rig_path).name, sha256=rig.rig.sha256, armature=arm.name),
+        head_bone=head.bone, forward_axis=framing.forward, facial_controls=facial, excluded_bones=probed.excluded,
+        shape_keys=shape_keys, camera=framing.camera, render=settings, rig_model=None, warnings=rig.warnings,
+        impact_tree=_impact_tree(head.bone, probed.controls, rig.tree),
+        skinned_meshes=rig.meshes, face_height=head.height, scene_file=SCENE_FILE, neutral_image="neutral.png",
+        # what the trainer's head row (job option head_motion) needs to know of the head's location channel
+        head_channels={"use_connect": bool(arm.data.bones[head.bone].use_connect),
+                       "use_local_location": bool(arm.data.bones[head.bone].use_local_location)})
 
 
 def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> ImpactNode:
@@ -137,6 +226,18 @@ def _impact_tree(head: str, controls: list[str], tree: naming.BoneTree) -> Impac
         parent = next((a for a in tree.ancestors(c) if a in nodes), None)
         (nodes[parent] if parent else root).children.append(nodes[c])
     return root
+
+
+def save_scene(out: Path, reg: Registration) -> None:
+    """Pack the textures (missing ones: a warning by file name) and save `out/scene.blend` uncompressed; a
+    first registration.json beside it."""
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        bpy.ops.file.pack_all()
+    except RuntimeError as e:  # a missing texture: render without it rather than fail
+        reg.warnings.append(_pack_warning(str(e)))
+    bpy.ops.wm.save_as_mainfile(filepath=str(out / SCENE_FILE), check_existing=False, compress=False)
+    reg.save(out)
 
 
 def _pack_warning(error: str) -> str:
@@ -149,8 +250,10 @@ def _pack_warning(error: str) -> str:
     return f"some textures could not be packed: {untraced(error)[:200]}"
 
 
-def _rig_model(out: Path, reg: Registration) -> None:
-    """Export rig_model.npz from the loaded scene, check it against Blender, record it in registration.json."""
+def export_rig_model(out: Path, reg: Registration) -> None:
+    """Export rig_model.npz from the loaded scene, check it against Blender, record it (never fails the
+    registration: a failed export is `exact: false` with the reason); scrub paths from every warning; save
+    registration.json."""
     from .rig_model_export import export_and_check
 
     t0 = time.perf_counter()
@@ -167,150 +270,14 @@ def _rig_model(out: Path, reg: Registration) -> None:
     reg.save(out)
 
 
-def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
-                 head_bone: str | None = None, include: str | None = None, exclude: str | None = None,
-                 resolution: int = 256) -> Registration:
-    """Register a rig into `out_dir` (created). Raises RigImportError / RegistrationError on bad input."""
-    out = Path(out_dir)
-    inc, exc = _compile(include, "--include"), _compile(exclude, "--exclude")
-    with tempfile.TemporaryDirectory(prefix="rigfit-import-") as tmp:
-        rig = import_rig(rig_path, tmp, armature)
-        arm = rig.armature_object
-        warnings = list(rig.warnings)
-        _to_quaternion(arm)
-        tree = bone_tree(arm)
-        meshes = rig.skinned_meshes
-        weights = mesh_weights(arm, meshes)
-        weighted = {b for mw in weights for i, b in enumerate(mw.bones) if mw.weights[:, i].max() > 0}
-
-        if head_bone is not None and head_bone not in tree.parent:
-            close = get_close_matches(head_bone, list(tree.parent), n=3)
-            raise RegistrationError(f"no bone named {head_bone!r} in armature {arm.name!r}"
-                                    + (f"; did you mean {', '.join(close)}?" if close else ""))
-        base = evaluated_positions(meshes)
-        head = head_bone or _find_head(tree, weighted, weights, base, warnings)
-        below = tree.descendants(head)
-        # the face region: the head and what hangs below it, hair and other spring bones left out
-        region_w = subtree_weight(weights, {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")})
-        region = region_w >= 0.5 if (region_w >= 0.5).any() else region_w > 0
-        if not region.any():
-            raise RegistrationError(f"head bone {head!r} and the bones below it deform no vertices: "
-                                    "pass the right --head-bone")
-        head_pts = base[region]
-        face_height = float(np.ptp(head_pts, axis=0).max())
-
-        # -- candidates and default exclusions (names), then probing -------------------------
-        excluded: list[ExcludedBone] = []
-        rigify_like = any(b.startswith("DEF-") for b in tree.parent) and any(not naming.is_mechanism(b) and
-                                                                             not b.startswith("DEF-") for b in below)
-        candidates = []
-        for b in below:
-            if exc and exc.search(b):
-                excluded.append(ExcludedBone(name=b, reason="excluded by --exclude"))
-                continue
-            forced = bool(inc and inc.search(b))
-            reason = naming.name_exclusion(b)
-            if reason is None and rigify_like and naming.is_mechanism(b):
-                reason = "control-rig mechanism bone (MCH-/ORG-)"
-            if reason is None and rigify_like and b.startswith("DEF-"):
-                reason = "deform bone of a control rig (DEF-): its controls move it"
-            if reason and not forced:
-                excluded.append(ExcludedBone(name=b, reason=reason))
-            else:
-                candidates.append(b)
-        units = {b: _location_scale(arm, arm.pose.bones[b]) for b in candidates}
-        probes = probe_bones(arm, meshes, candidates, base, steps={b: 0.05 * face_height / units[b] for b in candidates})
-        tol = MOVE_TOL * face_height
-        controls, face_mask, face_move = [], np.zeros(len(base), bool), np.zeros(len(base))
-        for b in candidates:
-            p = probes[b]
-            moved_loc, moved_rot = p.location > tol, p.rotation > tol
-            if not (moved_loc.any() or moved_rot.any()):
-                pb = arm.pose.bones[b]
-                if b not in weighted and not tree.children(b):
-                    reason = "unweighted end/tip leaf"
-                elif _follows_bones(pb, arm):
-                    reason = "follows constraints: its own channels move nothing"
-                else:
-                    reason = "moves no face vertices"
-                excluded.append(ExcludedBone(name=b, reason=reason))
-                continue
-            controls.append(b)
-            face_mask |= moved_loc | moved_rot
-            face_move = np.maximum(face_move, np.maximum(p.location, p.rotation))
-
-        # -- facing and camera ---------------------------------------------------------------
-        origin = np.array(arm.matrix_world @ arm.pose.bones[head].head)
-        forward, conf = geometry.facing_axis(head_pts, base[face_mask], face_move[face_mask], origin)
-        if conf < 0.05:
-            warnings.append("could not tell which way the face points; assumed -Y (edit forward_axis and camera "
-                            "in registration.json if wrong)")
-        matrix, ortho, clip = geometry.frame_ortho(head_pts, forward)
-        camera = Camera(type="ORTHO", matrix_world=matrix, ortho_scale=ortho, clip=clip,
-                        resolution=(resolution, resolution))
-
-        # -- controls ------------------------------------------------------------------------
-        taken: set[str] = set()
-        facial = []
-        for b in controls:
-            pb, p = arm.pose.bones[b], probes[b]
-            loc_lim, rot_lim = _limits(pb)
-            info = search_space.ChannelInfo(
-                lock_location=tuple(pb.lock_location), lock_rotation=tuple(pb.lock_rotation),
-                location_effective=bool((p.location > tol).any()), rotation_effective=bool((p.rotation > tol).any()),
-                is_eye=naming.is_eye(b), location_limits=tuple(loc_lim), rotation_limits_deg=tuple(rot_lim),
-                location_scale=units[b])
-            own = own_weight(weights, b)
-            facial.append(FacialControl(
-                name=b, parent=tree.parent[b], weighted=bool(own.max(initial=0) > 0), vertices=int((own > 0).sum()),
-                impact_map=(imp := impact_filename(b, taken)), influence_map="influence/" + imp[len("impact/"):],
-                search_space=SearchSpace(**search_space.search_space(face_height, info)),
-                kind="eye" if info.is_eye else "bone",
-                neutral=Channels(location=tuple(pb.location), rotation_quaternion=tuple(pb.rotation_quaternion),
-                                 scale=tuple(pb.scale)),
-                moves_vertices=int(((p.location > tol) | (p.rotation > tol)).sum())))
-        if not facial:
-            warnings.append(f"no facial controls found below {head!r}: only head motion can be fitted "
-                            "(pass --include REGEX or --head-bone NAME if the face has bones elsewhere)")
-        shape_keys = [ShapeKey(mesh=m, name=kb.name, range=(kb.slider_min, kb.slider_max))
-                      for m in meshes if bpy.data.objects[m].data.shape_keys
-                      for kb in bpy.data.objects[m].data.shape_keys.key_blocks[1:]]
-
-        if missing := textures.drop_missing_images(meshes):
-            warnings.append(textures.missing_warning(missing))
-        settings = textures.render_settings(meshes)
-        _hide_helpers(arm, meshes)
-        if settings.color_type == "MATERIAL":  # no image texture: a baked skin pattern flow can follow
-            shown = [o.name for o in bpy.data.objects if o.type == "MESH" and not o.hide_render]
-            settings.skin_pattern = SkinPattern(**skin_pattern.apply(shown, face_height))
-            settings.color_type = "VERTEX"
-        reg = Registration(
-            rig=RigInfo(file=Path(rig_path).name, sha256=rig.sha256, armature=arm.name),
-            head_bone=head, forward_axis=forward, facial_controls=facial, excluded_bones=excluded,
-            shape_keys=shape_keys, camera=camera, render=settings, rig_model=None, warnings=warnings,
-            impact_tree=_impact_tree(head, controls, tree),
-            skinned_meshes=meshes, face_height=face_height, scene_file=SCENE_FILE, neutral_image="neutral.png",
-            # what the trainer's head row (job option head_motion) needs to know of the head's location channel
-            head_channels={"use_connect": bool(arm.data.bones[head].use_connect),
-                           "use_local_location": bool(arm.data.bones[head].use_local_location)})
-        out.mkdir(parents=True, exist_ok=True)
-        try:
-            bpy.ops.file.pack_all()
-        except RuntimeError as e:  # a missing texture: render without it rather than fail
-            reg.warnings.append(_pack_warning(str(e)))
-        bpy.ops.wm.save_as_mainfile(filepath=str(out / SCENE_FILE), check_existing=False, compress=False)
-        reg.save(out)
-
-    engine = BlenderEngine()
-    engine.load(out)
-    _rig_model(out, reg)
+def render_maps(out: Path, engine: BlenderEngine, rig: Loaded, probed: ctl.Probed,
+                facial: list[FacialControl]) -> None:
+    """neutral.png through the engine, then per control its impact map (own normalised weights) and its
+    influence map (what probing it moved, scaled to 1)."""
     write_png(out / "neutral.png", engine.render_pose(Pose()))
     layers = []
     for c in facial:
-        layers.append((c.impact_map, own_weight(weights, c.name)))
-        move = np.maximum(probes[c.name].location, probes[c.name].rotation)
+        layers.append((c.impact_map, own_weight(rig.weights, c.name)))
+        move = np.maximum(probed.probes[c.name].location, probed.probes[c.name].rotation)
         layers.append((c.influence_map, move / max(float(move.max()), 1e-12)))
-    render_vertex_maps(bpy.context.scene, [(mw.mesh, mw.weights.shape[0]) for mw in weights], layers, out)
-    for w in reg.warnings:
-        log.warning("%s", w)
-    return reg
+    render_vertex_maps(bpy.context.scene, [(mw.mesh, mw.weights.shape[0]) for mw in rig.weights], layers, out)
