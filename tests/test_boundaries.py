@@ -43,7 +43,7 @@ def test_proto_trainer_api_do_not_import_bpy():
     got = probe("rigfit_proto", "rigfit_proto.pose", "rigfit_proto.registration", "rigfit_proto.messages",
                 "rigfit_proto.protocol", "rigfit_proto.framing", "rigfit_proto.errors",
                 "rigfit_proto.client", "rigfit_proto.bundle", "rigfit_proto.curve", "rigfit_proto.job",
-                "rigfit_proto.frames", "rigfit_proto.image_files", "rigfit_proto.smoothing",
+                "rigfit_proto.frames", "rigfit_proto.image_files", "rigfit_proto.smoothing", "rigfit_proto.children",
                 "rigfit_trainer", "rigfit_trainer.fit", "rigfit_trainer.cli_fit", "rigfit_trainer.local_pool",
                 "rigfit_trainer.options", "rigfit_trainer.frames", "rigfit_trainer.params",
                 "rigfit_trainer.methods.approximator", "rigfit_trainer.methods.cmaes",

@@ -56,7 +56,8 @@ def _limits(pb: bpy.types.PoseBone) -> tuple[list, list]:
                 hi = getattr(c, f"max_{ax}") - pb.location[i] if getattr(c, f"use_max_{ax}") else math.inf
                 loc[i] = (lo, hi)
             elif c.type == "LIMIT_ROTATION" and getattr(c, f"use_limit_{ax}"):
-                rot[i] = (math.degrees(getattr(c, f"min_{ax}") - euler[i]), math.degrees(getattr(c, f"max_{ax}") - euler[i]))
+                rot[i] = (math.degrees(getattr(c, f"min_{ax}") - euler[i]),
+                          math.degrees(getattr(c, f"max_{ax}") - euler[i]))
     return loc, rot
 
 

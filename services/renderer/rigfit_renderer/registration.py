@@ -131,7 +131,8 @@ def find_head(rig: Loaded, head_bone: str | None) -> Head:
     vertices at least half weighted to it and the non-hair bones below it (any weight when none is)."""
     head = head_bone or _head_by_name_or_structure(rig)
     below = rig.tree.descendants(head)
-    region_w = subtree_weight(rig.weights, {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")})
+    face_bones = {head, *(b for b in below if naming.name_exclusion(b) != "hair/spring bone")}
+    region_w = subtree_weight(rig.weights, face_bones)
     region = region_w >= 0.5 if (region_w >= 0.5).any() else region_w > 0
     if not region.any():
         raise RegistrationError(f"head bone {head!r} and the bones below it deform no vertices: "
@@ -156,7 +157,8 @@ def _head_by_name_or_structure(rig: Loaded) -> str:
         return float(np.ptp(base[w > 0], axis=0).max()) if (w > 0).any() else 0.0
 
     try:
-        head = structure.head_by_structure(tree, weighted, extent, float(np.ptp(base, axis=0).max()) if len(base) else 0.0)
+        size = float(np.ptp(base, axis=0).max()) if len(base) else 0.0
+        head = structure.head_by_structure(tree, weighted, extent, size)
     except structure.NoHeadStructure:
         raise RegistrationError(
             "no head bone found by name (tried head, Head, mHead, DEF-head, DEF-spine.006, mixamorig:Head, "
