@@ -21,7 +21,7 @@ if [ "$stamp_want" != "$stamp_have" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -c constraints.txt \
     -e proto -e services/renderer -e services/trainer -e services/api \
-    pytest pytest-timeout psutil hypothesis schemathesis PyYAML
+    pytest pytest-timeout psutil hypothesis schemathesis PyYAML selenium
   echo "$stamp_want" > .venv/.rigfit-stamp
 else
   echo "[install] up to date"

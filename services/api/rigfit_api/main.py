@@ -4,7 +4,8 @@
 
 Contract:
 - Routes live under /api/v1 (OpenAPI at /api/v1/openapi.json, docs at /api/v1/docs); GET /health answers at
-  /health and /api/v1/health, without a key.
+  /health and /api/v1/health, without a key; the studio page answers at / (static files under /static,
+  `api/routes/page.py`), without a key.
 - `store` None: the app opens `Store.open(settings.database, settings.data)` and closes it at shutdown; a
   given store is the caller's to close. Either way `create_schema()` runs once here.
 - DATA/tmp, DATA/rigs and DATA/jobs are made at start.
@@ -28,7 +29,7 @@ from pathlib import Path
 from fastapi import APIRouter, FastAPI
 
 from . import __version__
-from .api.routes import health, jobs, rigs
+from .api.routes import health, jobs, page, rigs
 from .errors import BodySizeLimit, install_handlers
 from .settings import Settings
 from .store import Store
@@ -130,4 +131,6 @@ def create_app(settings: Settings | None = None, store: Store | None = None) -> 
     api.include_router(rigs.router)
     api.include_router(jobs.router)
     app.include_router(api)
+    app.include_router(page.router)
+    page.mount_static(app)
     return app
