@@ -79,7 +79,8 @@ def test_renderer_engine_imports_bpy():
 
 
 GATEWAY = ["rigfit_api.main", "rigfit_api.api.routes.jobs", "rigfit_api.api.routes.rigs",
-           "rigfit_api.api.routes.health", "rigfit_api.api.deps", "rigfit_api.api.schemas", "rigfit_api.api.events", "rigfit_api.store",
+           "rigfit_api.api.routes.health", "rigfit_api.api.routes.page", "rigfit_api.api.deps",
+           "rigfit_api.api.schemas", "rigfit_api.api.events", "rigfit_api.store",
            "rigfit_api.uploads", "rigfit_api.errors", "rigfit_api.settings", "rigfit_api.exporter",
            "rigfit_api.registrar", "rigfit_api.serve"]
 HEAVY = ("torch", "cma", "rigfit_trainer", "bpy", "rigfit_renderer")

@@ -109,6 +109,9 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     shots.take("running")
     wait_for(d, "document.getElementById('job-state').dataset.state === 'completed'", JOB_S, "the job to complete")
     assert d.execute_script("return document.getElementById('plot').dataset.points") == "3"
+    assert d.execute_script("return document.getElementById('preview').naturalWidth") > 0, "the preview went blank"
+    row = [c.text for c in d.find_elements("css selector", f"#jobs tr[data-job='{job_id}'] td")]
+    assert row[1:3] == ["completed", "3/3"], row
     assert d.execute_script("return document.getElementById('job-progress').value") == 3
     served = client.get(f"/jobs/{job_id}/animation").json()
     assert f"confidence {served['frames'][-1]['confidence']:.2f}" in _by_id(d, "preview-caption").text

@@ -98,7 +98,7 @@ def test_openapi_lists_the_contract(env):
 
 def test_unknown_route_is_a_json_404(env):
     assert_error(env["client"].get("/api/v1/nothing-here"), 404, "not_found", "/api/v1/nothing-here")
-    assert_error(env["client"].get("/"), 404, "not_found")
+    assert_error(env["client"].get("/nothing-here"), 404, "not_found")  # "/" is the studio page
 
 
 def test_wrong_method_is_a_json_405(env):

@@ -13,7 +13,17 @@ function showError(err) {
   box.hidden = !err;
 }
 
-const jobView = new JobView({ showError, onEnded: () => listJobs() });
+const jobView = new JobView({ showError, onEnded: () => listJobs(), onProgress: updateRow });
+
+// the past-jobs row of the job being followed, kept current from its progress events
+function updateRow(jobId, p) {
+  const cells = document.querySelector(`#jobs tr[data-job="${jobId}"]`)?.children;
+  if (!cells) return;
+  cells[1].textContent = p.state;
+  cells[2].textContent = framesText(p);
+}
+
+const framesText = (j) => `${j.frames_done}/${j.frames_total}` + (j.frames_failed ? ` (${j.frames_failed} failed)` : "");
 
 // -- key ---------------------------------------------------------------------------------------------------
 async function useKey() {
@@ -21,7 +31,7 @@ async function useKey() {
   if (!getKey()) { $("key-state").textContent = "no key"; return; }
   try {
     const rigs = await json("/rigs?limit=100");
-    $("key-state").textContent = `key accepted: ${rigs.total} rig(s)`;
+    $("key-state").textContent = "key accepted";
     $("key-state").dataset.ok = "true";
     fillRigs(rigs.items);
     await listJobs();
@@ -97,7 +107,10 @@ $("rig-select").addEventListener("change", async () => {
 
 // -- drop zones --------------------------------------------------------------------------------------------
 function dropZone(zone, input, take) {
-  input.addEventListener("change", () => take([...input.files]));
+  input.addEventListener("change", () => {
+    take([...input.files]);
+    input.value = "";  // the next choice replaces this one (and the same file can be chosen again)
+  });
   zone.addEventListener("dragover", (ev) => { ev.preventDefault(); zone.classList.add("over"); });
   zone.addEventListener("dragleave", () => zone.classList.remove("over"));
   zone.addEventListener("drop", (ev) => {
@@ -158,7 +171,7 @@ async function listJobs() {
       const tr = document.createElement("tr");
       tr.dataset.job = j.id;
       const created = new Date(j.created_at * 1000).toLocaleString();
-      for (const text of [j.id, j.state, `${j.frames_done}/${j.frames_total}` + (j.frames_failed ? ` (${j.frames_failed} failed)` : ""), created]) {
+      for (const text of [j.id, j.state, framesText(j), created]) {
         tr.append(Object.assign(document.createElement("td"), { textContent: text }));
       }
       const open = Object.assign(document.createElement("button"), { type: "button", textContent: "Open" });

@@ -9,8 +9,9 @@ export const FORMATS = ["json", "fbx", "bvh", "glb", "blend"];
 const $ = (id) => document.getElementById(id);
 
 export class JobView {
-  constructor({ showError, onEnded }) {
+  constructor({ showError, onEnded, onProgress }) {
     this.showError = showError;
+    this.onProgress = onProgress;
     this.onEnded = onEnded;
     this.viewer = null;
     this.abort = null;
@@ -52,6 +53,7 @@ export class JobView {
     $("job-progress").max = p.frames_total || 1;
     $("job-progress").value = ended;
     $("job-cancel").disabled = !["queued", "running"].includes(p.state);
+    this.onProgress?.(this.job.id, p);
     drawConfidence($("plot"), this.points, this.total);
   }
 
@@ -64,18 +66,29 @@ export class JobView {
     }
   }
 
+  // Swaps in the new preview once it has loaded (no blank between two), unless a later one came meanwhile.
   async setPreview(url, caption = "latest preview") {
     const img = $("preview");
-    if (img.src) URL.revokeObjectURL(img.src);
-    img.removeAttribute("src");
-    $("preview-caption").textContent = caption;
-    if (!url) return;
-    try { img.src = await blobUrl(url); } catch (err) { this.showError(err); }
+    const token = (this.previewToken = (this.previewToken || 0) + 1);
+    const drop = () => { if (img.src) URL.revokeObjectURL(img.src); };
+    if (!url) {
+      drop(); img.removeAttribute("src"); img.alt = "";
+      $("preview-caption").textContent = caption;
+      return;
+    }
+    try {
+      const blob = await blobUrl(url);
+      if (token !== this.previewToken) { URL.revokeObjectURL(blob); return; }
+      drop();
+      img.src = blob; img.alt = "latest preview: target | fit | difference";
+      $("preview-caption").textContent = caption;
+    } catch (err) { this.showError(err); }
   }
 
   async done(d) {
     $("job-state").dataset.state = d.state;
-    $("job-state").textContent = `${d.state}` + (d.error ? `: ${d.error}` : "");
+    $("job-state").textContent = `${d.state}: ${this.framesDone} of ${this.total} frames fitted` +
+      (d.error ? ` (${d.error})` : "");
     $("job-cancel").disabled = true;
     this.onEnded?.();
     if (d.state === "deleted" || this.framesDone === 0) {

@@ -52,8 +52,11 @@ export class Viewer {
     let target = box.getCenter(new THREE.Vector3()), distance = size * 1.2;
     const head = headBone ? this.model.getObjectByName(THREE.PropertyBinding.sanitizeNodeName(headBone)) : null;
     if (head) {
-      target = head.getWorldPosition(new THREE.Vector3());
-      distance = size * 0.35;
+      // the face: the box of the head joint and every joint below it, seen from a few times its size
+      const joints = new THREE.Box3();
+      head.traverse((o) => joints.expandByPoint(o.getWorldPosition(new THREE.Vector3())));
+      target = joints.getCenter(new THREE.Vector3());
+      distance = Math.max(joints.getSize(new THREE.Vector3()).length() * 3, size * 0.1);
       this.container.dataset.framed = "head";
     } else {
       this.container.dataset.framed = "model";
