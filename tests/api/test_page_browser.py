@@ -64,6 +64,19 @@ def _start_job(driver, paths: list[str], renders: int) -> str:
                     60, "the new job's id")
 
 
+def _click_when_stable(driver, css: str, tries: int = 5) -> None:
+    """Clicks `css`, again if the page re-rendered it between finding and clicking (the jobs list refreshes)."""
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    for attempt in range(tries):
+        try:
+            driver.find_element("css selector", css).click()
+            return
+        except StaleElementReferenceException:
+            if attempt == tries - 1:
+                raise
+
+
 def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_path):  # noqa: F811
     d = browser
     shots = Shots(d)
@@ -72,7 +85,31 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     assert d.title == "rigfit studio"
     shots.take("empty")
 
+    # a wrong key, then a file that is no rig: one line each on the page, no traceback, no server path
+    _by_id(d, "key").send_keys("rk_not-a-key")
+    _by_id(d, "key-save").click()
+    wait_for(d, "document.getElementById('key-state').dataset.ok === 'false'", 30, "the wrong key to be refused")
+    assert "unknown or revoked" in _by_id(d, "error").text
+    _by_id(d, "key").send_keys(stack.key)
+    _by_id(d, "key-save").click()
+    wait_for(d, "document.getElementById('key-state').dataset.ok === 'true'", 30, "the key to be accepted")
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a rig")
+    _by_id(d, "rig-file").send_keys(str(notes))
+    wait_for(d, "document.getElementById('error').textContent.includes('notes.txt')", 30, "the refusal")
+    error = _by_id(d, "error").text
+    assert "unsupported rig file type" in error and "\n" not in error and "Traceback" not in error, error
+    assert str(stack.data) not in error and str(tmp_path) not in error, error
+    shots.take("refusals")
+    logged = severe_console(d)  # the browser logs each refused request; nothing else may be logged
+    assert [("status of 401" in e["message"], "status of 415" in e["message"]) for e in logged] == \
+        [(True, False), (False, True)], logged
+
     # the key: kept in this tab's sessionStorage only, never in the URL
+    d.refresh()  # a reload keeps the key (same tab)
+    wait_for(d, "document.getElementById('key-state').dataset.ok === 'true'", 30, "the key after a reload")
+    _by_id(d, "key-forget").click()
+    assert d.execute_script("return sessionStorage.getItem('rigfit.apiKey')") is None
     _by_id(d, "key").send_keys(stack.key)
     _by_id(d, "key-save").click()
     wait_for(d, "document.getElementById('key-state').dataset.ok === 'true'", 30, "the key to be accepted")
@@ -154,7 +191,9 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     wait_for(d, "document.querySelectorAll('#jobs tr').length === 2", 20, "two past jobs")
     rows = [r.get_attribute("data-job") for r in d.find_elements("css selector", "#jobs tr")]
     assert rows == [second, job_id]
-    d.find_element("css selector", f"#jobs tr[data-job='{job_id}'] button").click()
+    wait_for(d, f"document.querySelector(\"#jobs tr[data-job='{second}']\").children[1].textContent === 'cancelled'",
+             20, "the list to show the cancel")
+    _click_when_stable(d, f"#jobs tr[data-job='{job_id}'] button")
     wait_for(d, f"document.getElementById('job-id').textContent === '{job_id}' && "
                 "document.getElementById('job-state').dataset.state === 'completed' && "
                 "document.getElementById('plot').dataset.points === '3'", 60, "the past job reopened")
