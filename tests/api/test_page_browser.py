@@ -9,14 +9,17 @@ from __future__ import annotations
 import base64
 import io
 import json
+import math
+import subprocess
+import time
 
 import numpy as np
 import pytest
 from PIL import Image
 
 from browser_helpers import Shots, chrome, severe_console, wait_file, wait_for
-from conftest import RIG_FILES
-from test_up_e2e import client, frames, stack  # noqa: F401 - module fixtures reused (one stack here)
+from conftest import RIG_FILES, subprocess_env
+from test_up_e2e import RIGFIT, client, frames, stack  # noqa: F401 - module fixtures reused (one stack here)
 
 pytestmark = pytest.mark.timeout(600)
 KAIJU = RIG_FILES["kaiju"]
@@ -50,6 +53,46 @@ def _frame_files(client, rig_id: str, n: int, folder) -> list[str]:
         (folder / name).write_bytes(png)
         paths.append(str(folder / name))
     return paths
+
+
+def _posed_frames(stack, rig: dict, folder) -> list[str]:
+    """Neutral, the control with the widest rotation range turned to 80% of it (kaiju: the jaw), neutral:
+    `rigfit render` of the registration, so the fitted animation moves visibly between frames 0 and 1."""
+    reg_dir = stack.data / "rigs" / rig["id"] / "reg"
+    controls = rig["registration"]["facial_controls"]
+    control, axis, angle = max(((c, i, lo if -lo > hi else hi) for c in controls
+                                for i, (lo, hi) in enumerate(c["search_space"]["rotation_euler_deg"])),
+                               key=lambda t: abs(t[2]))
+    half = math.radians(0.8 * angle) / 2
+    delta = np.array([math.cos(half), 0.0, 0.0, 0.0])
+    delta[1 + axis] = math.sin(half)
+    w, x, y, z = (control.get("neutral") or {}).get("rotation_quaternion") or (1.0, 0.0, 0.0, 0.0)
+    dw, dx, dy, dz = delta  # q_neutral * q_delta (registration.SearchSpace)
+    q = [w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
+         w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw]
+    pose = folder / "open.json"
+    pose.write_text(json.dumps({"bones": {control["name"]: {"rotation_quaternion": q}}}))
+    posed = folder / "p1.png"
+    proc = subprocess.run([str(RIGFIT), "render", str(reg_dir), "--pose", str(pose), "--out", str(posed)],
+                          capture_output=True, text=True, timeout=120, env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    neutral = (reg_dir / "neutral.png").read_bytes()
+    (folder / "p0.png").write_bytes(neutral)
+    (folder / "p2.png").write_bytes(neutral)
+    return [str(folder / f"p{i}.png") for i in range(3)]
+
+
+def _canvas(driver) -> np.ndarray:
+    url = driver.execute_script("return document.querySelector('#viewer canvas').toDataURL('image/png')")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB"), float)
+
+
+def _at_frame(driver, key: str, frame: int) -> np.ndarray:
+    """The 3D view after pressing `key` on the frame slider, once it shows scene frame `frame`."""
+    _by_id(driver, "scrub").send_keys(key)
+    wait_for(driver, f"document.getElementById('scrub-frame').dataset.frame === '{frame}'", 10, f"frame {frame}")
+    time.sleep(0.5)  # a few animation frames drawn at the new time
+    return _canvas(driver)
 
 
 def _start_job(driver, paths: list[str], renders: int) -> str:
@@ -135,7 +178,7 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     shots.take("rig")
 
     # a 3-frame job, followed live
-    paths = _frame_files(client, rig["id"], 3, tmp_path)
+    paths = _posed_frames(stack, rig, tmp_path)
     _by_id(d, "opt-smoothing").clear()
     _by_id(d, "opt-smoothing").send_keys("0.3")
     job_id = _start_job(d, paths, renders=40)
@@ -147,8 +190,8 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     wait_for(d, "document.getElementById('job-state').dataset.state === 'completed'", JOB_S, "the job to complete")
     assert d.execute_script("return document.getElementById('plot').dataset.points") == "3"
     assert d.execute_script("return document.getElementById('preview').naturalWidth") > 0, "the preview went blank"
-    row = [c.text for c in d.find_elements("css selector", f"#jobs tr[data-job='{job_id}'] td")]
-    assert row[1:3] == ["completed", "3/3"], row
+    wait_for(d, f"(r => r && r.children[1].textContent === 'completed' && r.children[2].textContent === '3/3')"
+                f"(document.querySelector(\"#jobs tr[data-job='{job_id}']\"))", 20, "the job's row: completed 3/3")
     assert d.execute_script("return document.getElementById('job-progress').value") == 3
     served = client.get(f"/jobs/{job_id}/animation").json()
     assert f"confidence {served['frames'][-1]['confidence']:.2f}" in _by_id(d, "preview-caption").text
@@ -158,12 +201,22 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     t0 = float(wait_for(d, "Number(document.getElementById('viewer').dataset.time) > 0 && "
                            "document.getElementById('viewer').dataset.time", 20, "the animation to play"))
     wait_for(d, f"Number(document.getElementById('viewer').dataset.time) != {t0}", 10, "the clip time to move")
-    pixels = d.execute_script("return document.querySelector('#viewer canvas').toDataURL('image/png')")
-    view = np.asarray(Image.open(io.BytesIO(base64.b64decode(pixels.split(",", 1)[1]))).convert("RGB"), float)
+    view = _canvas(d)
     background = np.array([0x37, 0x47, 0x4F], float)
     covered = (np.abs(view - background).sum(axis=2) > 30).mean()
     assert 0.05 < covered < 0.98, f"the model covers {covered:.1%} of the 3D view"
     shots.take("completed-3d")
+    # the slider pauses and shows a frame: the posed frame 1 differs from frames 0 and 2 (both neutral)
+    from selenium.webdriver.common.keys import Keys
+
+    v1 = _at_frame(d, Keys.ARROW_RIGHT, 1)  # the slider starts at 0: a key that changes it fires `input`
+    shots.take("frame-1")
+    v0 = _at_frame(d, Keys.HOME, 0)
+    v2 = _at_frame(d, Keys.END, 2)
+    moved, still = np.abs(v1 - v0).mean(), np.abs(v2 - v0).mean()
+    (shots.folder / "viewer-frames.json").write_text(json.dumps({"mean_abs_rgb_frame1_vs_0": moved,
+                                                                  "mean_abs_rgb_frame2_vs_0": still}))
+    assert moved > 4 * still and moved > 0.5, f"frame 1 vs 0: {moved:.2f}, frame 2 vs 0: {still:.2f} (mean |RGB|)"
 
     # every format downloads, with the bytes the API serves
     for fmt in FORMATS:

@@ -17,8 +17,12 @@ export class JobView {
     this.abort = null;
     $("job-cancel").addEventListener("click", () => this.cancel());
     $("play").addEventListener("click", () => {
-      if (this.viewer) $("play").textContent = this.viewer.toggle() ? "Pause" : "Play";
+      if (!this.viewer) return;
+      const playing = this.viewer.toggle();
+      $("play").textContent = playing ? "Pause" : "Play";
+      $("viewer-state").textContent = playing ? "playing the fitted animation (looped)" : "paused";
     });
+    $("scrub").addEventListener("input", () => this.seek(Number($("scrub").value)));
   }
 
   open(job, rig) {
@@ -29,6 +33,7 @@ export class JobView {
     $("downloads").replaceChildren();
     $("viewer-state").textContent = "the 3D view opens when the job has ended";
     $("play").disabled = true;
+    this.scrubber([]);
     this.viewer?.clear();
     this.setPreview(null);
     this.progress({ state: job.state, frames_done: job.frames_done, frames_failed: job.frames_failed,
@@ -138,10 +143,34 @@ export class JobView {
                                 : "the export has no animation";
       $("play").disabled = !clips;
       $("play").textContent = "Pause";
+      if (clips) {
+        const doc = await json(`/jobs/${this.job.id}/animation?format=json`);
+        this.fps = doc.fps;
+        this.scrubber(doc.frames);
+      }
     } catch (err) {
       state.textContent = "the 3D view could not load the export";
       this.showError(err);
     }
+  }
+
+  // The frame slider: one step per fitted frame of the document (frame numbers may skip failed ones).
+  scrubber(frames) {
+    this.frames = frames;
+    $("scrub").max = String(Math.max(frames.length - 1, 0));
+    $("scrub").value = "0";
+    $("scrub").disabled = frames.length < 2;
+    $("scrub-frame").textContent = "";
+  }
+
+  seek(k) {
+    const f = this.frames?.[k];
+    if (!f || !this.viewer) return;
+    this.viewer.seek((f.frame - this.frames[0].frame) / this.fps);
+    $("play").textContent = "Play";
+    $("viewer-state").textContent = "paused: drag the slider to step through the frames";
+    $("scrub-frame").textContent = `frame ${f.frame} (${f.source}, confidence ${fmt(f.confidence)})`;
+    $("scrub-frame").dataset.frame = String(f.frame);
   }
 
   async cancel() {

@@ -39,6 +39,7 @@ export class Viewer {
     this.mixer = new THREE.AnimationMixer(this.model);
     const clip = gltf.animations[0];
     this.duration = clip ? clip.duration : 0;
+    this.startTime = clip && clip.tracks.length ? Math.min(...clip.tracks.map((t) => t.times[0])) : 0;
     if (clip) this.mixer.clipAction(clip).setLoop(THREE.LoopRepeat).play();
     this.playing = Boolean(clip);
     this.container.dataset.clips = String(gltf.animations.length);
@@ -78,6 +79,13 @@ export class Viewer {
   }
 
   toggle() { this.playing = !this.playing; return this.playing; }
+
+  // Pauses and shows the animation `t` seconds after its first key.
+  seek(t) {
+    if (!this.mixer) return;
+    this.playing = false;
+    this.mixer.setTime(this.startTime + t);
+  }
 
   tick() {
     const dt = this.clock.getDelta();
