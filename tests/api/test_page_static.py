@@ -89,3 +89,15 @@ def test_the_page_never_sends_the_key_in_a_url():
         text = js.read_text()
         assert "localStorage" not in text, js.name
         assert not re.search(r"[?&](api_?key|key|token)=", text, re.I), js.name
+
+
+def test_package_data_ships_every_static_file():
+    """A non-editable install (the Dockerfile's) ships only what pyproject's package-data globs name."""
+    import tomllib
+
+    pyproject = STATIC_DIR.parents[1] / "pyproject.toml"
+    patterns = tomllib.loads(pyproject.read_text())["tool"]["setuptools"]["package-data"]["rigfit_api"]
+    package = STATIC_DIR.parent
+    shipped = {p for pattern in patterns for p in package.glob(pattern) if p.is_file()}
+    files = {p for p in STATIC_DIR.rglob("*") if p.is_file()}
+    assert files and files <= shipped, sorted(str(p.relative_to(package)) for p in files - shipped)
