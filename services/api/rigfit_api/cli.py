@@ -140,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--data", required=True, metavar="DIR", help="the data directory (rigs, frames, exports)")
     a.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")
 
+    cl = add("client", "studio clients of the HTTP API: `client blender --out DIR` writes the Blender add-on's zip")
+    cl.add_argument("kind", choices=["blender"])
+    cl.add_argument("--out", required=True, metavar="DIR", help="where to write rigfit-blender-VERSION.zip")
+
     for sp in sub.choices.values():
         _env(sp)
     return p
@@ -217,6 +221,11 @@ def _run(args: argparse.Namespace) -> int:
 
         return run_up(host=args.host, port=args.port, workers=args.workers, data=args.data, lease_s=args.lease_s,
                       trainers=args.trainers, debug=args.debug, verbose=args.verbose)
+    if args.command == "client":
+        from .client_zip import build_blender_zip
+
+        print(build_blender_zip(args.out))
+        return 0
     raise RigfitError(f"`rigfit {args.command}` is not in this version yet")
 
 
