@@ -1,0 +1,99 @@
+"""A Blender session driving the installed rigfit add-on, for test_blender_addon_e2e.py (run with the pip bpy).
+
+    python blender_addon_session.py send ZIP RIG OUT.blend REPORT.json
+        empty scene; install ZIP as a user extension (enabled); import RIG (glTF); key an action of its own on
+        the armature ("existing"); send_rig() (server from RIGFIT_URL / RIGFIT_API_KEY); store the URL and
+        key in the add-on preferences and save them (the user's config); save OUT.blend.
+    python blender_addon_session.py fit IN.blend FRAMES_DIR FRAME OUT.blend REPORT.json
+        read the saved preferences, open IN.blend (no RIGFIT_* in the environment: the preferences are used); fit_frames(wait=True)
+        with a small budget; set the current frame to FRAME; import_animation(); save OUT.blend, open it
+        again and dump every action's keys.
+REPORT.json: what the test checks. Exit 1 with the operator's error on stderr when an operator fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import bpy
+
+ADDON = "bl_ext.user_default.rigfit"
+
+
+def armature():
+    return next(o for o in bpy.data.objects if o.type == "ARMATURE")
+
+
+def call(op, **kw) -> None:
+    try:
+        result = op(**kw)
+    except RuntimeError as e:  # the operator's self.report ERROR
+        print(f"OPERATOR FAILED: {str(e).strip()}", file=sys.stderr)
+        sys.exit(1)
+    if "FINISHED" not in result:
+        print(f"OPERATOR FAILED: {result}", file=sys.stderr)
+        sys.exit(1)
+
+
+def dump_actions() -> dict:
+    out = {}
+    for action in bpy.data.actions:
+        curves = {}
+        for layer in action.layers:
+            for strip in layer.strips:
+                for bag in strip.channelbags:
+                    for fc in bag.fcurves:
+                        curves[f"{bag.slot.identifier}|{fc.data_path}|{fc.array_index}"] = [
+                            list(k.co) for k in fc.keyframe_points]
+        out[action.name] = {"fake_user": action.use_fake_user, "curves": curves}
+    return out
+
+
+def send(zip_path: str, rig: str, out_blend: str, report: str) -> None:
+    for obj in list(bpy.data.objects):
+        bpy.data.objects.remove(obj)
+    bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+    bpy.ops.import_scene.gltf(filepath=rig)
+    arm = armature()
+    bpy.context.view_layer.objects.active = arm
+    arm.pose.bones[0].keyframe_insert("location", frame=1)  # keyed at its current value: the pose is unchanged
+    arm.animation_data.action.name = "existing"
+    call(bpy.ops.rigfit.send_rig)
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+    prefs.server_url, prefs.api_key = os.environ["RIGFIT_URL"], os.environ["RIGFIT_API_KEY"]
+    bpy.ops.wm.save_userpref()
+    bpy.ops.wm.save_as_mainfile(filepath=out_blend, compress=False)  # so the test can search its bytes
+    neutral = next(i for i in bpy.data.images if i.name.startswith("rigfit neutral"))
+    json.dump({"rig_id": arm.get("rigfit_rig_id"), "armature": arm.name, "neutral": neutral.name,
+               "neutral_size": list(neutral.size), "neutral_packed": neutral.packed_file is not None,
+               "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))
+
+
+def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> None:
+    bpy.ops.wm.read_userpref()  # what a stock Blender does at start (the pip bpy starts with factory prefs)
+    bpy.ops.wm.open_mainfile(filepath=in_blend)
+    arm = armature()
+    bpy.context.view_layer.objects.active = arm
+    enabled = ADDON in bpy.context.preferences.addons
+    call(bpy.ops.rigfit.fit_frames, filepath=frames, smoothing=0.0, head_motion=True, expressiveness=1.0,
+         renders=40, wait=True)
+    job_id = arm.get("rigfit_last_job")
+    preview = bpy.data.images.get("rigfit preview")
+    preview_size = list(preview.size) if preview else None
+    bpy.context.scene.frame_current = int(frame)
+    call(bpy.ops.rigfit.import_animation)
+    assigned = arm.animation_data.action.name
+    bpy.ops.wm.save_as_mainfile(filepath=out_blend)
+    bpy.ops.wm.open_mainfile(filepath=out_blend)
+    json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned,
+               "preview_size": preview_size,
+               "fps": bpy.context.scene.render.fps / bpy.context.scene.render.fps_base,
+               "actions": dump_actions(),
+               "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))
+
+
+if __name__ == "__main__":
+    verb, *args = sys.argv[1:]
+    {"send": send, "fit": fit}[verb](*args)

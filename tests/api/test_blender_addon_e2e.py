@@ -1,0 +1,135 @@
+"""The Blender add-on end to end, against a real `rigfit up` (test_up_e2e's stack and client fixtures).
+
+`rigfit client blender --out` builds the zip; a pip-bpy SUBPROCESS with throwaway user dirs
+(BLENDER_USER_RESOURCES / _CONFIG / _SCRIPTS / _EXTENSIONS, all honoured by bpy 5.0) installs it as a stock
+Blender would, imports kaiju, keys an action of its own and runs send_rig (blender_addon_session.py `send`).
+Frames are made from the neutral the server rendered for that rig (test_up_e2e.frames). A second session
+on the saved .blend and the saved preferences runs fit_frames(wait=True) and import_animation from frame 7;
+its keys must equal the server's JSON animation (values and frame numbers), and the earlier action stays.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, RIG_FILES, subprocess_env
+from test_up_e2e import RIGFIT, client, frames, stack  # noqa: F401 - fixtures reused, not copied
+
+SESSION = Path(__file__).with_name("blender_addon_session.py")
+START_AT = 7
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def blender_env(tmp: Path, **extra: str) -> dict:
+    env = {k: v for k, v in subprocess_env().items() if not k.startswith(("RIGFIT_", "BLENDER_USER_"))}
+    env.pop("PYTHONPATH", None)  # the add-on must stand alone: no rigfit package on the path it needs
+    for name in ("RESOURCES", "CONFIG", "SCRIPTS", "EXTENSIONS"):
+        env[f"BLENDER_USER_{name}"] = str(tmp / "blender-user" / name.lower())
+    env["HOME"] = str(tmp / "home")
+    return {**env, **extra}
+
+
+def session(env: dict, *args, timeout: float = 420) -> dict:
+    report = Path(args[-1])
+    proc = subprocess.run([sys.executable, str(SESSION), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=report.parent)
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    return json.loads(report.read_text())
+
+
+@pytest.fixture(scope="module")
+def addon_zip(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("zip")
+    proc = subprocess.run([str(RIGFIT), "client", "blender", "--out", str(out)], capture_output=True, text=True,
+                          timeout=60, env=subprocess_env())
+    assert proc.returncode == 0, proc.stderr
+    path = Path(proc.stdout.strip())
+    assert path.parent == out and path.is_file(), proc.stdout
+    return path
+
+
+def test_the_zip_holds_the_manifest_and_the_package(addon_zip):
+    names = zipfile.ZipFile(addon_zip).namelist()
+    assert "blender_manifest.toml" in names and "__init__.py" in names and "http_client.py" in names, names
+    sources = sorted(p.name for p in (REPO / "clients" / "blender" / "rigfit_blender").glob("*.py"))
+    assert sorted(n for n in names if n.endswith(".py")) == sources
+
+
+def test_client_blender_refuses_a_file_as_out(tmp_path):
+    target = tmp_path / "file.txt"
+    target.write_text("x")
+    proc = subprocess.run([str(RIGFIT), "client", "blender", "--out", str(target)], capture_output=True,
+                          text=True, timeout=60, env=subprocess_env())
+    assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and "not a folder" in proc.stderr, proc.stderr
+    assert str(tmp_path) not in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def sent(stack, client, addon_zip, tmp_path_factory):  # noqa: F811
+    tmp = tmp_path_factory.mktemp("addon")
+    env = blender_env(tmp, RIGFIT_URL=stack.url, RIGFIT_API_KEY=stack.key)
+    report = session(env, "send", addon_zip, RIG_FILES["kaiju"], tmp / "sent.blend", tmp / "send.json")
+    return tmp, report
+
+
+def test_send_rig_registers_and_offers_the_neutral(stack, client, sent):  # noqa: F811
+    tmp, report = sent
+    assert report["rigfit_modules"] == [], "the add-on imported rigfit packages"
+    rig = client.get(f"/rigs/{report['rig_id']}")
+    assert rig.status_code == 200, rig.text
+    reg = rig.json()["registration"]
+    assert reg["rig"]["armature"] == report["armature"] and reg["head_bone"] == "Head", reg["head_bone"]
+    assert report["neutral_size"] == reg["camera"]["resolution"] and report["neutral_packed"], report
+    blend = (tmp / "sent.blend").read_bytes()
+    assert report["rig_id"].encode() in blend  # the rig id travels with the armature
+    assert stack.key.encode() not in blend, "the API key was saved into the .blend"
+
+
+def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa: F811
+    tmp, report = sent
+    folder = tmp / "frames"
+    folder.mkdir()
+    for _, (name, png, _mime) in frames(client, {"id": report["rig_id"]}, 3):
+        (folder / name).write_bytes(png)
+    env = blender_env(tmp)  # no RIGFIT_*: the preferences saved by the first session are used
+    got = session(env, "fit", tmp / "sent.blend", folder, START_AT, tmp / "fitted.blend", tmp / "fit.json")
+    assert got["enabled_from_saved_prefs"] and got["rigfit_modules"] == [], got
+    assert got["preview_size"] and got["preview_size"][0] > got["preview_size"][1] > 0, got  # a side-by-side sheet
+    job = client.get(f"/jobs/{got['job_id']}").json()
+    assert job["state"] == "completed" and job["frames_done"] == 3, job
+    anim = client.get(f"/jobs/{got['job_id']}/animation", params={"format": "json"}).json()
+    assert got["assigned"] == f"rigfit {got['job_id']}" and got["fps"] == anim["fps"] == 24, got
+    actions = got["actions"]
+    assert "existing" in actions and actions["existing"]["fake_user"], list(actions)
+    assert len(actions["existing"]["curves"]) == 3, actions["existing"]  # untouched: root location x, y, z
+    curves = actions[got["assigned"]]["curves"]
+    expected, frames_at = {}, [START_AT + f["frame"] - anim["start_frame"] for f in anim["frames"]]
+    for bone in {b for f in anim["frames"] for b in f["bones"]}:
+        for channel, width in (("location", 3), ("rotation_quaternion", 4)):
+            for i in range(width):
+                expected[f'OBArmature|pose.bones["{bone}"].{channel}|{i}'] = [
+                    f["bones"][bone][channel][i] for f in anim["frames"]]
+    assert set(curves) == set(expected), sorted(set(curves) ^ set(expected))[:6]
+    for path, values in expected.items():
+        keys = np.array(curves[path])
+        assert keys[:, 0].tolist() == frames_at, (path, keys[:, 0])
+        if "rotation_quaternion" in path:  # the add-on may flip a key's sign (the same rotation)
+            continue
+        assert np.allclose(keys[:, 1], values, atol=1e-6), (path, keys[:, 1], values)
+    for bone in {b for f in anim["frames"] for b in f["bones"]}:
+        for n, f in enumerate(anim["frames"]):
+            q = np.array([curves[f'OBArmature|pose.bones["{bone}"].rotation_quaternion|{i}'][n][1] for i in range(4)])
+            want = np.array(f["bones"][bone]["rotation_quaternion"], float)
+            want /= np.linalg.norm(want)
+            assert np.allclose(q, want, atol=1e-6) or np.allclose(q, -want, atol=1e-6), (bone, n, q, want)
+    moved = [p for p, v in expected.items() if np.ptp(v) > 1e-5]
+    assert moved, "every channel is constant over the three frames: the comparison would prove little"
