@@ -12,6 +12,7 @@ import json
 import mimetypes
 import os
 import socket
+import time
 import urllib.error
 import urllib.parse
 import urllib.request
@@ -19,7 +20,7 @@ import uuid
 
 KEY_HEADER = "X-API-Key"
 IMAGE_TYPES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
-VIDEO_TYPES = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".gif", ".zip")
+RESUME_S = 0.5  # pause before resuming a dropped event stream
 
 
 class ApiError(Exception):
@@ -135,7 +136,8 @@ class Client:
 
     def events(self, job_id: str, last_id: str | None = None, timeout: float = 60.0):
         """Yield (event, data dict) from GET /jobs/{id}/events until `done` (the last one yielded).
-        A dropped stream is resumed with Last-Event-ID (three tries in a row before ApiError)."""
+        A dropped stream is resumed with Last-Event-ID after RESUME_S (three drops without an event between
+        them end in ApiError)."""
         tries = 0
         while True:
             headers = {"Accept": "text/event-stream", **({"Last-Event-ID": last_id} if last_id else {})}
@@ -173,6 +175,7 @@ class Client:
             tries += 1
             if tries >= 3:
                 raise err
+            time.sleep(RESUME_S)
 
     # -- plumbing -------------------------------------------------------------------------------------------------
     def json(self, method: str, path: str, body: bytes | None = None, ctype: str | None = None,
