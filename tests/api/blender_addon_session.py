@@ -6,8 +6,8 @@
         key in the add-on preferences and save them (the user's config); save OUT.blend.
     python blender_addon_session.py fit IN.blend FRAMES_DIR FRAME OUT.blend REPORT.json
         read the saved preferences, open IN.blend (no RIGFIT_* in the environment: the preferences are used); fit_frames(wait=True)
-        with a small budget; set the current frame to FRAME; import_animation(); save OUT.blend, open it
-        again and dump every action's keys.
+        with a small budget; set the current frame to FRAME; import_animation(); the same fit without wait
+        (fit_in_background); save OUT.blend, open it again and dump every action's keys.
 REPORT.json: what the test checks. Exit 1 with the operator's error on stderr when an operator fails.
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 
 import bpy
 
@@ -71,6 +72,25 @@ def send(zip_path: str, rig: str, out_blend: str, report: str) -> None:
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))
 
 
+def fit_in_background(frames: str) -> dict:
+    """fit_frames without wait: the operator returns at once; pumping the add-on's timer function (timers do
+    not fire in a script) applies what the worker thread posted, until the job's progress says it ended."""
+    runtime = sys.modules[ADDON + ".runtime"]
+    t0 = time.monotonic()
+    call(bpy.ops.rigfit.fit_frames, filepath=frames, renders=40, wait=False)
+    returned_s = time.monotonic() - t0
+    job_id, deadline = None, time.monotonic() + 300
+    while time.monotonic() < deadline:
+        runtime.drain()
+        job_id = armature().get("rigfit_last_job")
+        state = runtime.STATE["progress"].get(job_id, {}).get("state")
+        if state in ("completed", "failed", "cancelled") and not runtime.STATE["busy"]:
+            break
+        time.sleep(0.1)
+    return {"returned_s": returned_s, "job_id": job_id, "progress": runtime.STATE["progress"].get(job_id),
+            "message": runtime.STATE["message"], "total_s": time.monotonic() - t0}
+
+
 def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> None:
     bpy.ops.wm.read_userpref()  # what a stock Blender does at start (the pip bpy starts with factory prefs)
     bpy.ops.wm.open_mainfile(filepath=in_blend)
@@ -85,9 +105,10 @@ def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> 
     bpy.context.scene.frame_current = int(frame)
     call(bpy.ops.rigfit.import_animation)
     assigned = arm.animation_data.action.name
+    background = fit_in_background(frames)
     bpy.ops.wm.save_as_mainfile(filepath=out_blend)
     bpy.ops.wm.open_mainfile(filepath=out_blend)
-    json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned,
+    json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned, "background": background,
                "preview_size": preview_size,
                "fps": bpy.context.scene.render.fps / bpy.context.scene.render.fps_base,
                "actions": dump_actions(),

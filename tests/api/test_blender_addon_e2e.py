@@ -2,7 +2,7 @@
 
 `rigfit client blender --out` builds the zip; a pip-bpy SUBPROCESS with throwaway user dirs
 (BLENDER_USER_RESOURCES / _CONFIG / _SCRIPTS / _EXTENSIONS, all honoured by bpy 5.0) installs it as a stock
-Blender would, imports kaiju, keys an action of its own and runs send_rig (blender_addon_session.py `send`).
+Blender would (the zip also passes Blender's own `extension validate`), imports kaiju, keys an action of its own and runs send_rig (blender_addon_session.py `send`).
 Frames are made from the neutral the server rendered for that rig (test_up_e2e.frames). A second session
 on the saved .blend and the saved preferences runs fit_frames(wait=True) and import_animation from frame 7;
 its keys must equal the server's JSON animation (values and frame numbers), and the earlier action stays.
@@ -10,6 +10,7 @@ its keys must equal the server's JSON animation (values and frame numbers), and 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -57,11 +58,28 @@ def addon_zip(tmp_path_factory) -> Path:
     return path
 
 
+def test_the_real_gateways_errors_are_one_line(stack, addon_zip):  # noqa: F811
+    spec = importlib.util.spec_from_file_location("addon_http", REPO / "clients/blender/rigfit_blender/http_client.py")
+    hc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hc)
+    for key, route, code in (("rk_wrong", "/rigs/x", "unauthorized"), (stack.key, "/rigs/nope", "rig_not_found"),
+                             (stack.key, "/jobs/nope/animation?format=xyz", "format_unknown")):
+        with pytest.raises(hc.ApiError) as e:
+            hc.Client(stack.url, key).json("GET", route)
+        assert e.value.code == code and "\n" not in str(e.value) and "Traceback" not in str(e.value), str(e.value)
+    assert hc.Client(stack.url.removesuffix("/api/v1"), stack.key).health()["status"] == "ok"
+
+
 def test_the_zip_holds_the_manifest_and_the_package(addon_zip):
     names = zipfile.ZipFile(addon_zip).namelist()
     assert "blender_manifest.toml" in names and "__init__.py" in names and "http_client.py" in names, names
     sources = sorted(p.name for p in (REPO / "clients" / "blender" / "rigfit_blender").glob("*.py"))
     assert sorted(n for n in names if n.endswith(".py")) == sources
+    bpy_dir = Path(importlib.util.find_spec("bpy").submodule_search_locations[0])  # found, not imported
+    validator = next(bpy_dir.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    proc = subprocess.run([sys.executable, str(validator), "validate", str(addon_zip)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0 and "FATAL" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
 
 
 def test_client_blender_refuses_a_file_as_out(tmp_path):
@@ -131,5 +149,10 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
             want = np.array(f["bones"][bone]["rotation_quaternion"], float)
             want /= np.linalg.norm(want)
             assert np.allclose(q, want, atol=1e-6) or np.allclose(q, -want, atol=1e-6), (bone, n, q, want)
+    bg = got["background"]
+    assert bg["job_id"] != got["job_id"] and bg["progress"]["state"] == "completed", bg
+    assert bg["progress"]["frames_done"] == 3 and "completed" in bg["message"], bg
+    assert bg["returned_s"] < 2 < bg["total_s"], bg  # the operator did not wait for the job
+    print(f"fit_frames(wait=False) returned in {bg['returned_s']:.2f} s; the job ended {bg['total_s']:.1f} s after")
     moved = [p for p, v in expected.items() if np.ptp(v) > 1e-5]
     assert moved, "every channel is constant over the three frames: the comparison would prove little"
