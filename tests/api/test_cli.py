@@ -90,6 +90,8 @@ def test_bad_verb_arguments_are_a_clean_error(verb):
     (["fit", "x"], ["--out"]),
     (["broker"], ["--bind"]),
     (["curve", "x", "--out", "o"], ["keygen"]),
+    (["client", "--out", "o"], ["kind"]),
+    (["client", "maya", "--out", "o"], ["blender"]),
 ])
 def test_usage_errors_are_one_line(args, needles, tmp_path):
     assert_clean_error(rigfit(*args, cwd=tmp_path), *needles)
