@@ -2,7 +2,7 @@
 
     python blender_addon_session.py send ZIP RIG OUT.blend REPORT.json
         empty scene; install ZIP as a user extension (enabled); import RIG (glTF); key an action of its own on
-        the armature ("existing"); send_rig() (server from RIGFIT_URL / RIGFIT_API_KEY); store the URL and
+        the armature ("existing"); unpack its texture to a file (so send_rig sends a zip with it); send_rig() (server from RIGFIT_URL / RIGFIT_API_KEY); store the URL and
         key in the add-on preferences and save them (the user's config); save OUT.blend.
     python blender_addon_session.py fit IN.blend FRAMES_DIR FRAME OUT.blend REPORT.json
         read the saved preferences, open IN.blend (no RIGFIT_* in the environment: the preferences are used); fit_frames(wait=True)
@@ -61,7 +61,14 @@ def send(zip_path: str, rig: str, out_blend: str, report: str) -> None:
     bpy.context.view_layer.objects.active = arm
     arm.pose.bones[0].keyframe_insert("location", frame=1)  # keyed at its current value: the pose is unchanged
     arm.animation_data.action.name = "existing"
+    texture = os.path.join(os.path.dirname(out_blend), "user textures", "color-palette.png")
+    os.makedirs(os.path.dirname(texture))
+    img = bpy.data.images["color-palette"]  # packed by the glTF importer: unpack it, as a file on this machine
+    img.save(filepath=texture)
+    img.unpack(method="REMOVE")
+    img.filepath = texture
     call(bpy.ops.rigfit.send_rig)
+    texture_path_kept = img.filepath == texture  # before saving (which makes paths relative)
     prefs = bpy.context.preferences.addons[ADDON].preferences
     prefs.server_url, prefs.api_key = os.environ["RIGFIT_URL"], os.environ["RIGFIT_API_KEY"]
     bpy.ops.wm.save_userpref()
@@ -69,6 +76,7 @@ def send(zip_path: str, rig: str, out_blend: str, report: str) -> None:
     neutral = next(i for i in bpy.data.images if i.name.startswith("rigfit neutral"))
     json.dump({"rig_id": arm.get("rigfit_rig_id"), "armature": arm.name, "neutral": neutral.name,
                "neutral_size": list(neutral.size), "neutral_packed": neutral.packed_file is not None,
+               "texture_path_kept": texture_path_kept,
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))
 
 

@@ -2,7 +2,7 @@
 
 `rigfit client blender --out` builds the zip; a pip-bpy SUBPROCESS with throwaway user dirs
 (BLENDER_USER_RESOURCES / _CONFIG / _SCRIPTS / _EXTENSIONS, all honoured by bpy 5.0) installs it as a stock
-Blender would (the zip also passes Blender's own `extension validate`), imports kaiju, keys an action of its own and runs send_rig (blender_addon_session.py `send`).
+Blender would (the zip also passes Blender's own `extension validate`), imports kaiju, keys an action of its own, unpacks its texture to a file and runs send_rig (a zip then) (blender_addon_session.py `send`).
 Frames are made from the neutral the server rendered for that rig (test_up_e2e.frames). A second session
 on the saved .blend and the saved preferences runs fit_frames(wait=True) and import_animation from frame 7;
 its keys must equal the server's JSON animation (values and frame numbers), and the earlier action stays.
@@ -107,6 +107,9 @@ def test_send_rig_registers_and_offers_the_neutral(stack, client, sent):  # noqa
     reg = rig.json()["registration"]
     assert reg["rig"]["armature"] == report["armature"] and reg["head_bone"] == "Head", reg["head_bone"]
     assert report["neutral_size"] == reg["camera"]["resolution"] and report["neutral_packed"], report
+    assert reg["render"]["color_type"] == "TEXTURE", reg["render"]  # the unpacked texture travelled in the zip
+    assert not [w for w in reg["warnings"] if "color-palette" in w or "texture" in w.lower()], reg["warnings"]
+    assert rig.json()["filename"] == "Armature.zip" and report["texture_path_kept"], (rig.json()["filename"], report)
     blend = (tmp / "sent.blend").read_bytes()
     assert report["rig_id"].encode() in blend  # the rig id travels with the armature
     assert stack.key.encode() not in blend, "the API key was saved into the .blend"
