@@ -3,7 +3,8 @@
     python blender_addon_session.py send ZIP RIG OUT.blend REPORT.json
         empty scene; install ZIP as a user extension (enabled); import RIG (glTF); key an action of its own on
         the armature ("existing"); unpack its texture to a file (so send_rig sends a zip with it); send_rig() (server from RIGFIT_URL / RIGFIT_API_KEY); store the URL and
-        key in the add-on preferences and save them (the user's config); save OUT.blend.
+        key in the add-on preferences and save them (the user's config); save OUT.blend. Also records the
+        one-line errors of import_animation before send_rig, fit_frames of a missing path, refresh with a bad key.
     python blender_addon_session.py fit IN.blend FRAMES_DIR FRAME OUT.blend REPORT.json
         read the saved preferences, open IN.blend (no RIGFIT_* in the environment: the preferences are used); fit_frames(wait=True)
         with a small budget; set the current frame to FRAME; import_animation(); the same fit without wait
@@ -38,6 +39,15 @@ def call(op, **kw) -> None:
         sys.exit(1)
 
 
+def error_of(op, **kw) -> str:
+    """The one line an operator reports as its error (RuntimeError in a script); '' if it succeeded."""
+    try:
+        op(**kw)
+    except RuntimeError as e:
+        return str(e).strip()
+    return ""
+
+
 def dump_actions() -> dict:
     out = {}
     for action in bpy.data.actions:
@@ -67,16 +77,20 @@ def send(zip_path: str, rig: str, out_blend: str, report: str) -> None:
     img.save(filepath=texture)
     img.unpack(method="REMOVE")
     img.filepath = texture
+    errors = {"no_rig_id": error_of(bpy.ops.rigfit.import_animation)}
     call(bpy.ops.rigfit.send_rig)
+    errors["no_frames"] = error_of(bpy.ops.rigfit.fit_frames, filepath=os.path.join(texture, "nowhere"), wait=True)
     texture_path_kept = img.filepath == texture  # before saving (which makes paths relative)
     prefs = bpy.context.preferences.addons[ADDON].preferences
-    prefs.server_url, prefs.api_key = os.environ["RIGFIT_URL"], os.environ["RIGFIT_API_KEY"]
+    prefs.server_url, prefs.api_key = os.environ["RIGFIT_URL"], "rk_wrong"
+    errors["bad_key"] = error_of(bpy.ops.rigfit.refresh, wait=True)
+    prefs.api_key = os.environ["RIGFIT_API_KEY"]
     bpy.ops.wm.save_userpref()
     bpy.ops.wm.save_as_mainfile(filepath=out_blend, compress=False)  # so the test can search its bytes
     neutral = next(i for i in bpy.data.images if i.name.startswith("rigfit neutral"))
     json.dump({"rig_id": arm.get("rigfit_rig_id"), "armature": arm.name, "neutral": neutral.name,
                "neutral_size": list(neutral.size), "neutral_packed": neutral.packed_file is not None,
-               "texture_path_kept": texture_path_kept,
+               "texture_path_kept": texture_path_kept, "errors": errors,
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))
 
 

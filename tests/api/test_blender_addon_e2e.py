@@ -110,6 +110,11 @@ def test_send_rig_registers_and_offers_the_neutral(stack, client, sent):  # noqa
     assert reg["render"]["color_type"] == "TEXTURE", reg["render"]  # the unpacked texture travelled in the zip
     assert not [w for w in reg["warnings"] if "color-palette" in w or "texture" in w.lower()], reg["warnings"]
     assert rig.json()["filename"] == "Armature.zip" and report["texture_path_kept"], (rig.json()["filename"], report)
+    errors = report["errors"]
+    for name, needle in (("no_rig_id", "send the armature first"), ("no_frames", "nowhere: no such file"),
+                         ("bad_key", "check the API key")):
+        assert needle in errors[name] and "\n" not in errors[name] and "Traceback" not in errors[name], errors
+        assert str(tmp) not in errors[name], errors[name]  # no local path either
     blend = (tmp / "sent.blend").read_bytes()
     assert report["rig_id"].encode() in blend  # the rig id travels with the armature
     assert stack.key.encode() not in blend, "the API key was saved into the .blend"
