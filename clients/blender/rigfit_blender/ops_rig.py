@@ -57,7 +57,7 @@ class RIGFIT_OT_send_rig(bpy.types.Operator):
                 data = f.read()
         except (OSError, RuntimeError) as e:
             shutil.rmtree(folder, ignore_errors=True)
-            self.report({"ERROR"}, f"could not write the rig: {str(e).splitlines()[0] if str(e) else e.__class__.__name__}")
+            self.report({"ERROR"}, f"could not write the rig to a temporary file ({e.__class__.__name__})")
             return {"CANCELLED"}
         shutil.rmtree(folder, ignore_errors=True)
         for w in warnings:
