@@ -190,8 +190,9 @@ class Stack:
             self._wait(self._health, HEALTH_START_S, "the gateway")
             if not self.stop.is_set():
                 workers = f"{self.workers} render worker{'s' if self.workers != 1 else ''}"
-                _say(f"rigfit is up: http://{self.local_host}:{self.port}/api/v1  "
-                     f"({workers}, data {self.data}; Ctrl-C stops it)")
+                root = f"http://{self.local_host}:{self.port}"
+                _say(f"rigfit is up: {root}/api/v1  (the studio page: {root}/; "
+                     f"{workers}, data {self.data}; Ctrl-C stops it)")
             while not self.stop.wait(0.25):
                 why = self.check()
                 if why:
