@@ -8,7 +8,7 @@
     python blender_addon_session.py fit IN.blend FRAMES_DIR FRAME OUT.blend REPORT.json
         read the saved preferences, open IN.blend (no RIGFIT_* in the environment: the preferences are used); fit_frames(wait=True)
         with a small budget; set the current frame to FRAME; import_animation(); the same fit without wait
-        (fit_in_background); save OUT.blend, open it again and dump every action's keys.
+        (fit_in_background); draw the sidebar panel on a recording layout; save OUT.blend, open it again and dump every action's keys.
 REPORT.json: what the test checks. Exit 1 with the operator's error on stderr when an operator fails.
 """
 
@@ -113,6 +113,55 @@ def fit_in_background(frames: str) -> dict:
             "message": runtime.STATE["message"], "total_s": time.monotonic() - t0}
 
 
+class Layout:
+    """A recording stand-in for the UILayout a panel draws into (a background Blender draws no UI): every call
+    is logged, and an icon Blender does not know or an operator that is not registered is a problem."""
+
+    ICONS = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
+
+    def __init__(self, log: list, problems: list):
+        self.log, self.problems = log, problems
+
+    def _icon(self, icon: str) -> None:
+        if icon not in self.ICONS:
+            self.problems.append(f"unknown icon {icon!r}")
+
+    def label(self, text: str = "", icon: str = "NONE", **_kw) -> None:
+        self._icon(icon)
+        self.log.append(["label", text, icon])
+
+    def operator(self, idname: str, text: str | None = None, icon: str = "NONE", **_kw):
+        self._icon(icon)
+        module, _, name = idname.partition(".")
+        try:
+            getattr(getattr(bpy.ops, module), name).get_rna_type()
+        except (AttributeError, KeyError):
+            self.problems.append(f"unknown operator {idname!r}")
+        self.log.append(["operator", idname, icon])
+        return type("OperatorProperties", (), {})()
+
+    def prop(self, data, name: str, **_kw) -> None:
+        if not hasattr(data, name):
+            self.problems.append(f"no property {name!r}")
+        self.log.append(["prop", name])
+
+    def template_icon(self, icon_value: int = 0, scale: float = 1.0) -> None:
+        self.log.append(["template_icon", scale])
+
+    def box(self):
+        return Layout(self.log, self.problems)
+
+    row = column = box
+
+
+def draw_panel() -> dict:
+    """What the sidebar panel draws for the active armature now (its draw() on a recording layout)."""
+    log, problems = [], []
+    panel = getattr(bpy.types, "RIGFIT_PT_panel")
+    panel.draw(type("Panel", (), {"layout": Layout(log, problems)})(), bpy.context)
+    return {"log": log, "problems": problems}
+
+
 def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> None:
     bpy.ops.wm.read_userpref()  # what a stock Blender does at start (the pip bpy starts with factory prefs)
     bpy.ops.wm.open_mainfile(filepath=in_blend)
@@ -128,10 +177,11 @@ def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> 
     call(bpy.ops.rigfit.import_animation)
     assigned = arm.animation_data.action.name
     background = fit_in_background(frames)
+    panel = draw_panel()
     bpy.ops.wm.save_as_mainfile(filepath=out_blend)
     bpy.ops.wm.open_mainfile(filepath=out_blend)
     json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned, "background": background,
-               "preview_size": preview_size,
+               "preview_size": preview_size, "panel": panel,
                "fps": bpy.context.scene.render.fps / bpy.context.scene.render.fps_base,
                "actions": dump_actions(),
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))

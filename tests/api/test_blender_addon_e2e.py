@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO, RIG_FILES, subprocess_env
+from posed_frames import posed_frames
 from test_up_e2e import RIGFIT, client, frames, stack  # noqa: F401 - fixtures reused, not copied
 
 SESSION = Path(__file__).with_name("blender_addon_session.py")
@@ -124,8 +125,7 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
     tmp, report = sent
     folder = tmp / "frames"
     folder.mkdir()
-    for _, (name, png, _mime) in frames(client, {"id": report["rig_id"]}, 3):
-        (folder / name).write_bytes(png)
+    posed_frames(stack, client.get(f"/rigs/{report['rig_id']}").json(), folder)  # the jaw opens in frame 1
     env = blender_env(tmp)  # no RIGFIT_*: the preferences saved by the first session are used
     got = session(env, "fit", tmp / "sent.blend", folder, START_AT, tmp / "fitted.blend", tmp / "fit.json")
     assert got["enabled_from_saved_prefs"] and got["rigfit_modules"] == [], got
@@ -162,5 +162,14 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
     assert bg["progress"]["frames_done"] == 3 and "completed" in bg["message"], bg
     assert bg["returned_s"] < 2 < bg["total_s"], bg  # the operator did not wait for the job
     print(f"fit_frames(wait=False) returned in {bg['returned_s']:.2f} s; the job ended {bg['total_s']:.1f} s after")
+    panel = got["panel"]
+    assert not panel["problems"], panel["problems"]
+    texts = [entry[1] for entry in panel["log"] if entry[0] == "label"]
+    assert any(t.startswith("rig ") and report["rig_id"] in t for t in texts), texts
+    assert any(t.startswith(bg["job_id"][:8]) and "completed 3/3" in t for t in texts), texts
+    assert any(t.startswith("latest preview") for t in texts) and any(  # the latest preview is shown
+        e[0] == "template_icon" for e in panel["log"]), panel["log"]
+    assert {"rigfit.send_rig", "rigfit.fit_frames", "rigfit.import_animation"} <= {
+        e[1] for e in panel["log"] if e[0] == "operator"}, panel["log"]
     moved = [p for p, v in expected.items() if np.ptp(v) > 1e-5]
     assert moved, "every channel is constant over the three frames: the comparison would prove little"

@@ -9,8 +9,6 @@ from __future__ import annotations
 import base64
 import io
 import json
-import math
-import subprocess
 import time
 
 import numpy as np
@@ -18,8 +16,9 @@ import pytest
 from PIL import Image
 
 from browser_helpers import Shots, chrome, severe_console, wait_file, wait_for
-from conftest import RIG_FILES, subprocess_env
-from test_up_e2e import RIGFIT, client, frames, stack  # noqa: F401 - module fixtures reused (one stack here)
+from posed_frames import posed_frames
+from conftest import RIG_FILES
+from test_up_e2e import client, frames, stack  # noqa: F401 - module fixtures reused (one stack here)
 
 pytestmark = pytest.mark.timeout(600)
 KAIJU = RIG_FILES["kaiju"]
@@ -53,33 +52,6 @@ def _frame_files(client, rig_id: str, n: int, folder) -> list[str]:
         (folder / name).write_bytes(png)
         paths.append(str(folder / name))
     return paths
-
-
-def _posed_frames(stack, rig: dict, folder) -> list[str]:
-    """Neutral, the control with the widest rotation range turned to 80% of it (kaiju: the jaw), neutral:
-    `rigfit render` of the registration, so the fitted animation moves visibly between frames 0 and 1."""
-    reg_dir = stack.data / "rigs" / rig["id"] / "reg"
-    controls = rig["registration"]["facial_controls"]
-    control, axis, angle = max(((c, i, lo if -lo > hi else hi) for c in controls
-                                for i, (lo, hi) in enumerate(c["search_space"]["rotation_euler_deg"])),
-                               key=lambda t: abs(t[2]))
-    half = math.radians(0.8 * angle) / 2
-    delta = np.array([math.cos(half), 0.0, 0.0, 0.0])
-    delta[1 + axis] = math.sin(half)
-    w, x, y, z = (control.get("neutral") or {}).get("rotation_quaternion") or (1.0, 0.0, 0.0, 0.0)
-    dw, dx, dy, dz = delta  # q_neutral * q_delta (registration.SearchSpace)
-    q = [w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
-         w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw]
-    pose = folder / "open.json"
-    pose.write_text(json.dumps({"bones": {control["name"]: {"rotation_quaternion": q}}}))
-    posed = folder / "p1.png"
-    proc = subprocess.run([str(RIGFIT), "render", str(reg_dir), "--pose", str(pose), "--out", str(posed)],
-                          capture_output=True, text=True, timeout=120, env=subprocess_env())
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    neutral = (reg_dir / "neutral.png").read_bytes()
-    (folder / "p0.png").write_bytes(neutral)
-    (folder / "p2.png").write_bytes(neutral)
-    return [str(folder / f"p{i}.png") for i in range(3)]
 
 
 def _canvas(driver) -> np.ndarray:
@@ -178,7 +150,7 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     shots.take("rig")
 
     # a 3-frame job, followed live
-    paths = _posed_frames(stack, rig, tmp_path)
+    paths = posed_frames(stack, rig, tmp_path)
     _by_id(d, "opt-smoothing").clear()
     _by_id(d, "opt-smoothing").send_keys("0.3")
     job_id = _start_job(d, paths, renders=40)
