@@ -15,8 +15,8 @@ function is the pool (space.to_poses, batches of <= 256 split over the workers).
 
 Methods: `neutral` (fit = the neutral pose) and `oracle` (fit = the GT pose) are pseudo-methods, measured like
 any other (their 1 and 0 are computed, not written in); any other NAME is `rigfit_trainer.methods.NAME.Method`,
-built as `rigfit fit` builds it (`rigfit_trainer.fit.method_for`: the approximator gets the impact tree, flow
-the registration folder), skipped with a note if the module is missing. Fitted poses are evaluated through
+built as `rigfit fit` builds it (`rigfit_trainer.pipeline.build_method` with the rig's registration context:
+the approximator takes the impact tree from it, flow the rig model), skipped with a note if the module is missing. Fitted poses are evaluated through
 `python -m rigfit_renderer.metric` (face vertices) in batches; per frame: ratio2d, ratio3d, abs3d_pct
 (rigfit_renderer.metric.frame_metrics), seconds, renders. Results are appended to --out (JSONL) keyed by
 (rig, method, kind, expression, seed): a rerun skips keys already there. The table covers exactly this run's
@@ -51,9 +51,10 @@ import targets  # noqa: E402  (bench/targets.py)
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
-from rigfit_trainer.fit import method_for, start_point  # noqa: E402  (as `rigfit fit` builds and starts methods)
-from rigfit_trainer.methods.base import Budget  # noqa: E402
+from rigfit_trainer.fit import start_point  # noqa: E402  (as `rigfit fit` starts methods)
+from rigfit_trainer.methods.base import Budget, RegContext  # noqa: E402
 from rigfit_trainer.params import ControlSpace, head_row, key_neutrals  # noqa: E402
+from rigfit_trainer.pipeline import build_method  # noqa: E402  (as `rigfit fit` builds methods)
 
 REPO = targets.REPO
 PSEUDO = ("neutral", "oracle")
@@ -123,6 +124,7 @@ class RigRun:
         self.name, self.args, self.pool = name, args, pool
         self.reg_dir = targets.register(name, args.work)
         self.reg = Registration.load(self.reg_dir)
+        self.ctx = RegContext.load(self.reg_dir, self.reg)
         head = head_row(self.reg, self.reg_dir) if args.head_motion else None
         if args.head_motion and head is None:
             raise SystemExit(f"{name}: --head-motion: the rig has no fittable head row (params.head_row)")
@@ -212,8 +214,8 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
     if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
         init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
         extra = 1
-    res = method_for(method, dict(run.args.method_options), run.reg, run.reg_dir).fit(target, run.space, render,
-                                                                                      budget, init=init)
+    res = build_method(method, dict(run.args.method_options), run.ctx).fit(target, run.space, render, budget,
+                                                                           init=init)
     return {"pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
             "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations),
             "start": "encoder" if run.encoder is not None else "neutral"}

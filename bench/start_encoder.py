@@ -13,7 +13,7 @@ Evaluation: `--random` seeded random GT poses (bench/targets.py random_gts: unif
 made exactly as bench/fit.py makes them (targets.make_target, same rng keys: same frames as bench/fit.py for the
 same seed), and two fits per target: `neutral` and `encoder` (the prediction alone, no render); with --fit, each
 method also fits every target from neutral and from the encoder's prediction (`init`), with the per-fit budget,
-as `rigfit fit` builds it (rigfit_trainer.fit.method_for; flow needs an exact rig model). Poses are scored
+as `rigfit fit` builds it (rigfit_trainer.pipeline.build_method; flow needs an exact rig model). Poses are scored
 through `python -m rigfit_renderer.metric` (targets.face_set) with rigfit_renderer.metric.frame_metrics:
 ratio2d (the contract's metric: 0 perfect, 1 = neutral), ratio3d, abs3d_pct. predict ms is the mean wall time
 of StartEncoder.predict per frame (after one warm-up), torch on --threads threads.
@@ -35,10 +35,10 @@ from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
 from rigfit_trainer import start_encoder  # noqa: E402
-from rigfit_trainer.fit import method_for  # noqa: E402  (the options `rigfit fit` gives each method)
-from rigfit_trainer.methods.base import Budget  # noqa: E402
+from rigfit_trainer.methods.base import Budget, RegContext  # noqa: E402
 from rigfit_trainer.local_pool import LocalPool  # noqa: E402
 from rigfit_trainer.params import ControlSpace  # noqa: E402
+from rigfit_trainer.pipeline import build_method  # noqa: E402  (the context `rigfit fit` gives each method)
 
 KINDS = ("clean", "degraded", "warped")  # bench/fit.py's order: part of the target rng key
 
@@ -69,6 +69,7 @@ def parse_args(argv):
 def run_rig(name: str, args, pool) -> tuple[dict, list[dict]]:
     reg_dir = targets.register(name, args.work)
     reg = Registration.load(reg_dir)
+    ctx = RegContext.load(reg_dir, reg)
     space = ControlSpace(reg)
     rig = pool.add_rig(reg_dir)
 
@@ -121,8 +122,8 @@ def run_rig(name: str, args, pool) -> tuple[dict, list[dict]]:
             for start in ("neutral", "encoder"):
                 for i, f in enumerate(frames):
                     t1 = time.monotonic()
-                    res = method_for(m, {}, reg, reg_dir).fit(f, space, render, budget,
-                                                              init=space.neutral() if start == "neutral" else us[i])
+                    res = build_method(m, {}, ctx).fit(f, space, render, budget,
+                                                       init=space.neutral() if start == "neutral" else us[i])
                     add(f"{m} from {start}", i, space.to_pose(res.u), time.monotonic() - t1, int(res.renders))
     fit = targets.face_set(reg_dir, poses, cache)
     for k, row in enumerate(rows):

@@ -47,10 +47,11 @@ def godette(registered):
 
 
 def _method(name: str, folder, reg):
-    from rigfit_trainer.fit import method_for
+    from rigfit_trainer.methods.base import RegContext
+    from rigfit_trainer.pipeline import build_method
 
     opts = {"approximator": {"passes": 1}, "flow": {"passes": 9}}[name]
-    return method_for(name, opts, reg, folder)  # as rigfit fit builds it (impact tree, reg_dir)
+    return build_method(name, opts, RegContext.load(folder, reg))  # as rigfit fit builds it
 
 
 @pytest.mark.parametrize("name, renders", [("approximator", 700), ("flow", 10)])

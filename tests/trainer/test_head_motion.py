@@ -105,7 +105,7 @@ def test_approximator_searches_the_head_first():
             seen.extend(int(c) for c in changed)
         return [np.zeros((8, 8, 3), np.uint8) for _ in us]
 
-    approximator.Method(passes=1, impact_tree=None).fit(np.zeros((8, 8, 3), np.uint8), space, render,
+    approximator.Method(None, passes=1).fit(np.zeros((8, 8, 3), np.uint8), space, render,
                                                         Budget(renders=12))
     assert seen and seen[0] == space.head_row
 
@@ -231,8 +231,9 @@ def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered)
     must come back neutral (the shift is the frame's similarity), not as a turned head or an opened jaw."""
     import cv2
 
-    from rigfit_trainer.fit import method_for
     from rigfit_trainer.local_pool import LocalPool
+    from rigfit_trainer.methods.base import RegContext
+    from rigfit_trainer.pipeline import build_method
     from rigfit_trainer.methods.flow_setup import setup_for
 
     folder = registered("sample")
@@ -245,9 +246,9 @@ def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered)
         h, w = neutral.shape[:2]
         shifted = cv2.warpAffine(neutral, np.float32([[1, 0, 2], [0, 1, -3]]), (w, h), borderMode=cv2.BORDER_REPLICATE)
         noisy = np.clip(shifted + np.random.default_rng(0).normal(0, 3, shifted.shape), 0, 255).astype(np.uint8)
-        method = method_for("flow", {}, reg, folder)
+        method = build_method("flow", {}, RegContext.load(folder, reg))
         res = method.fit(noisy, space, render, Budget(renders=40))
-    s = setup_for(str(folder), space)
+    s = setup_for(RegContext.load(folder, reg), space)
     rows = np.union1d(s.solve_rows(0.0), s.rigid)
     drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - s.pixels(space.neutral()[None], rows)[0], axis=1)
     print(f"shifted neutral: drift {drift.mean():.3f} px (max {drift.max():.2f}), similarity {method.similarity}")

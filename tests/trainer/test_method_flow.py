@@ -23,7 +23,7 @@ from conftest import run_python
 from rigfit_proto.registration import Registration
 from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import flow
-from rigfit_trainer.methods.base import Budget
+from rigfit_trainer.methods.base import Budget, RegContext
 from rigfit_trainer.params import ControlSpace
 from trainer_helpers import jaw_open_scene
 
@@ -53,7 +53,7 @@ def test_needs_an_exact_rig_model(registered, tmp_path):
     folder = registered("sample")
     space = ControlSpace(Registration.load(folder))
     target = np.zeros((256, 256, 3), np.uint8)
-    with pytest.raises(ValueError, match="reg_dir"):
+    with pytest.raises(ValueError, match="registration context"):
         flow.Method().fit(target, space, lambda us: [], Budget(renders=5))
     inexact = tmp_path / "inexact"
     shutil.copytree(folder, inexact)
@@ -61,11 +61,11 @@ def test_needs_an_exact_rig_model(registered, tmp_path):
     doc["rig_model"] = {**doc["rig_model"], "exact": False, "reason": "constraints (faked)"}
     (inexact / "registration.json").write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=r"needs an exact rig model .*constraints \(faked\).*use approximator"):
-        flow.Method(reg_dir=str(inexact)).fit(target, space, lambda us: [], Budget(renders=5))
+        flow.Method(RegContext.load(inexact)).fit(target, space, lambda us: [], Budget(renders=5))
     (inexact / "registration.json").write_text(json.dumps({**doc, "rig_model": {**doc["rig_model"], "exact": True}}))
     (inexact / "rig_model.npz").unlink()
     with pytest.raises(ValueError, match="needs an exact rig model .*use approximator"):
-        flow.Method(reg_dir=str(inexact)).fit(target, space, lambda us: [], Budget(renders=5))
+        flow.Method(RegContext.load(inexact)).fit(target, space, lambda us: [], Budget(renders=5))
 
 
 @needs_bpy
@@ -75,7 +75,7 @@ def test_real_fit_of_an_opened_jaw(registered, tmp_path):
     with jaw_open_scene(folder) as (reg, space, render, gt):
         target, neutral_img = render([gt, space.neutral()])
         t0 = time.monotonic()
-        res = flow.Method(reg_dir=str(folder), passes=29).fit(target, space, render, Budget(renders=30))
+        res = flow.Method(RegContext.load(folder), passes=29).fit(target, space, render, Budget(renders=30))
         seconds = time.monotonic() - t0
     neutral_loss = pixel_loss(prepare(neutral_img), prepare(target))
     assert res.renders <= 30

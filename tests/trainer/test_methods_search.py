@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from pathlib import Path
 import threading
 import time
 
@@ -27,7 +28,7 @@ from conftest import run_python
 from rigfit_proto.registration import ImpactNode, Registration
 from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods import approximator, cmaes
-from rigfit_trainer.methods.base import Budget
+from rigfit_trainer.methods.base import Budget, RegContext
 from rigfit_trainer.params import ControlSpace
 from trainer_helpers import jaw_open_scene
 
@@ -91,9 +92,8 @@ def fake():
 
 
 def _make(name, **opts):
-    if name == "approximator":
-        opts.setdefault("impact_tree", fake_registration().impact_tree)
-    return METHODS[name](**opts)
+    ctx = RegContext(fake_registration(), Path("unused")) if name == "approximator" else None  # its impact tree
+    return METHODS[name](ctx, **opts)
 
 
 def _loss(render: FakeRender, u, target) -> float:
@@ -252,11 +252,9 @@ REAL = {  # options, renders budget, max ratio2d: tuned to 30-45 s each on 2 cor
 def test_real_fit_of_an_opened_jaw(sample_fit, name, tmp_path):
     folder, reg, space, render, target, gt = sample_fit
     opts, renders, max_ratio = REAL[name]
-    if name == "approximator":
-        opts = {**opts, "impact_tree": reg.impact_tree}
     neutral_loss = pixel_loss(prepare(render([space.neutral()])[0]), prepare(target))
     t0 = time.monotonic()
-    res = METHODS[name](**opts).fit(target, space, render, Budget(renders=renders))
+    res = METHODS[name](RegContext.load(folder, reg), **opts).fit(target, space, render, Budget(renders=renders))
     seconds = time.monotonic() - t0
     assert res.renders <= renders
     assert res.loss < 0.6 * neutral_loss, (res.loss, neutral_loss)

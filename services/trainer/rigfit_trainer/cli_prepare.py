@@ -17,10 +17,11 @@ from pathlib import Path
 
 from rigfit_proto.errors import RigfitError
 from rigfit_proto.job import parse_options
-from rigfit_proto.registration import FILENAME, Registration
+from rigfit_proto.registration import FILENAME
 
 from .cli_fit import open_pool
-from .fit import job_space, pool_render
+from .fit import pool_render
+from .pipeline import rig_space
 
 
 def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, workers: int = 2,
@@ -30,8 +31,7 @@ def run_prepare(reg_dir: str, *, renders: int = 2000, seconds: float = 60.0, wor
         raise RigfitError(f"{folder} is not a registration folder (no {FILENAME}): run `rigfit register` first")
     if renders < 1 or seconds <= 0:
         raise RigfitError("--renders must be at least 1 and --seconds above 0")
-    reg = Registration.load(folder)
-    space = job_space(reg, folder, parse_options(None))  # the space a default fit uses
+    _, space = rig_space(folder, parse_options(None))  # the space a default fit's RigPipeline uses
     if space.dim == 0:
         raise RigfitError("the registration has no free facial control or shape key to prepare for")
     from .start_encoder import prepare

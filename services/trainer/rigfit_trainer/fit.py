@@ -1,7 +1,6 @@
 """The parts of a frame's fit that every caller shares (the chain itself: rigfit_trainer.pipeline).
 
-`job_space` (the control space a job fits), `pool_render` (its render function), `method_for` (a method for a
-registration), `start_point` (where a frame's fit starts), `fit_frame` (one frame with the face checks) and
+`job_space` (the control space a job fits), `pool_render` (its render function), `start_point` (where a frame's fit starts), `fit_frame` (one frame with the face checks) and
 `frame_fields` (the animation frame's fields). Ground truth never enters here.
 
 Every frame goes through `fit_frame`: a target that does not look like the rig's face is not fitted (flag
@@ -12,7 +11,6 @@ replaced by the start pose too, so a blank or unrelated frame never yields a wil
 
 from __future__ import annotations
 
-import importlib
 import logging
 import threading
 from collections.abc import Callable
@@ -22,7 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from rigfit_proto.client import RenderPool
-from rigfit_proto.errors import RigfitError
 from rigfit_proto.job import JobOptions
 from rigfit_proto.protocol import MAX_POSES
 from rigfit_proto.registration import Registration
@@ -69,27 +66,6 @@ def pool_render(pool: RenderPool, rig, space: ControlSpace, spread: int = 1) -> 
         return [img for batch in pool.render_batches(rig, chunks) for img in batch]
 
     return render
-
-
-def load_method(name: str, options: dict):
-    """The Method class of rigfit_trainer.methods.<name>, built with its options (ValueError if unknown)."""
-    module = importlib.import_module(f"rigfit_trainer.methods.{name}")
-    return module.Method(**options)
-
-
-def method_for(name: str, options: dict, reg: Registration, reg_dir: str | Path):
-    """The method `name` for a registration: its options plus what the method takes from the registration
-    (approximator: the impact tree, for its control order; flow: the folder, for the rig model). Raises
-    RigfitError (naming the method) when the method refuses its options or the rig."""
-    options = dict(options)
-    if name == "approximator":  # controls in impact-tree order: parents before children
-        options["impact_tree"] = reg.impact_tree
-    if name == "flow":  # it solves through the registration's rig model
-        options["reg_dir"] = str(reg_dir)
-    try:
-        return load_method(name, options)
-    except (ValueError, TypeError) as e:
-        raise RigfitError(f"method {name}: {e}") from None
 
 
 def start_point(space: ControlSpace, render, target: np.ndarray, prev: np.ndarray | None,

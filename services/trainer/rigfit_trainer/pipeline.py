@@ -2,18 +2,23 @@
 
     outcome = fit_frames(reg_dir, frames, options, pool)   # `rigfit fit`: a sequence through one pipeline
     pipe = RigPipeline(reg_dir, options, pool)        # space, render function, method, neutral, face check, encoder
+    method = build_method(name, method_options, ctx)  # a method alone (the benches), ctx = RegContext.load(reg_dir)
+    ctx, space = rig_space(reg_dir, options)          # a job's registration context and space (`rigfit prepare`)
     fit = pipe.fit(target, prev=None)                 # start point (previous u / start encoder) -> fit_frame
     fields = pipe.fields(fit)                         # the animation frame's fields, and `params` (the u itself)
     prev = pipe.prev_from(result)                     # the u a stored result warm-starts the next frame from
 
 `rigfit fit` (fit_frames, below), the trainer daemon (a job's frames, each claimed on its own) and the benches use
-it, so a fitting change is made once. A result keeps its parameters (`params`, the space's u as nested lists):
+it, so a fitting change is made once; `rigfit prepare` trains for the space of `rig_space` (the pipeline's own),
+and the benches that fit without the face checks build their methods with `build_method`, the one place a method meets its registration context (methods.base.RegContext:
+the registration, its folder and rig model, the impact tree). A result keeps its parameters (`params`, the space's u as nested lists):
 the next frame warm-starts from exactly that u on both paths; a result without them (or from another space)
 is read back from its absolute pose. `params` is internal: exports leave it out.
 """
 
 from __future__ import annotations
 
+import importlib
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -24,17 +29,35 @@ import numpy as np
 
 from rigfit_proto.bundle import bundle_id
 from rigfit_proto.client import RenderPool
+from rigfit_proto.errors import RigfitError
 from rigfit_proto.frames import FrameError
 from rigfit_proto.job import JobOptions, resolve_method
 from rigfit_proto.registration import Registration
 from rigfit_proto.smoothing import smooth_frames
 
 from .confidence import FaceCheck
-from .fit import FrameFit, fit_frame, frame_fields, head_for, job_space, load_encoder, method_for, pool_render, \
-    start_point
+from .fit import FrameFit, fit_frame, frame_fields, job_space, load_encoder, pool_render, start_point
 from .imaging import pixel_loss, prepare
-from .methods.base import Progress
-from .params import HeadRow
+from .methods.base import Progress, RegContext
+from .params import ControlSpace, HeadRow
+
+
+def build_method(name: str, options: dict, ctx: RegContext):
+    """rigfit_trainer.methods.<name>.Method built with its options and the registration context. Raises
+    RigfitError naming the method when it refuses its options (a rig it cannot fit: at its first fit)."""
+    module = importlib.import_module(f"rigfit_trainer.methods.{name}")
+    try:
+        return module.Method(ctx, **options)
+    except (ValueError, TypeError) as e:
+        raise RigfitError(f"method {name}: {e}") from None
+
+
+def rig_space(reg_dir: str | Path, options: JobOptions, *, reg: Registration | None = None,
+              head: HeadRow | None | bool = True) -> tuple[RegContext, ControlSpace]:
+    """The registration context and the control space a job with `options` fits (fit.job_space; `head`: a
+    cached fit.head_for result, or True to look it up)."""
+    ctx = RegContext.load(reg_dir, reg)
+    return ctx, job_space(ctx.registration, reg_dir, options, head=head)
 
 
 class RigPipeline:
@@ -44,14 +67,12 @@ class RigPipeline:
     def __init__(self, reg_dir: str | Path, options: JobOptions, pool: RenderPool, *, reg: Registration | None = None,
                  rig=None, head: HeadRow | None | bool = True):
         self.reg_dir, self.options = Path(reg_dir), options
-        self.reg = reg or Registration.load(reg_dir)
-        if head is True:
-            head = head_for(self.reg, reg_dir, options)
-        self.space = job_space(self.reg, reg_dir, options, head=head)
+        self.ctx, self.space = rig_space(reg_dir, options, reg=reg, head=head)
+        self.reg = self.ctx.registration
         self.rig = rig if rig is not None else pool.add_rig(reg_dir)
         self.render = pool_render(pool, self.rig, self.space)
         self.method_name = resolve_method(options.method, self.reg)
-        self.method = method_for(self.method_name, options.method_options, self.reg, reg_dir)
+        self.method = build_method(self.method_name, options.method_options, self.ctx)
         (self.neutral_img,) = self.render([self.space.neutral()])
         self.check = FaceCheck(self.neutral_img)
         self.encoder = load_encoder(reg_dir, self.space)

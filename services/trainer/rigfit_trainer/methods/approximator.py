@@ -1,6 +1,6 @@
 """The thesis's "approximator" (section 3.4): a coordinate-wise interval-halving search, the classical baseline.
 
-    Method(passes=2, start_interval=1.0, min_step=1/64, impact_tree=reg.impact_tree).fit(target, space, render, budget)
+    Method(RegContext.load(reg_dir), passes=2, start_interval=1.0, min_step=1/64).fit(target, space, render, budget)
 
 For each control, in impact-tree order (parents before children: a depth-first walk of `impact_tree`;
 controls the tree does not name follow in the space's order; the space's head row, the parent of all, comes
@@ -32,63 +32,21 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rigfit_trainer.imaging import pixel_loss, prepare
-from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from pydantic import Field
+
+from rigfit_trainer.imaging import prepare
+from rigfit_trainer.methods.base import (Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker,
+                                         score, start_point)
 from rigfit_trainer.params import ControlSpace
 
-DEFAULTS = {
-    "passes": 2,  # walks over all controls
-    "start_interval": 1.0,  # interval width of the first pass, in the unit range (1.0 = the whole range)
-    "min_step": 1.0 / 64,  # an axis stops when its interval is below this width
-    "pass_shrink": 0.5,  # pass p starts with start_interval * pass_shrink**p
-    "reuse_centre": True,  # do not re-render the centre (its loss is known)
-    "impact_tree": None,  # ImpactNode, its dict, a Registration, or None (the space's order)
-}
+class Options(MethodOptions):
+    """The approximator's options (docs/contract.md "Job options")."""
 
-
-def check_options(options: dict, defaults: dict) -> dict:
-    """`defaults` updated by `options`; raises ValueError("unknown option ...") for a name not in defaults."""
-    unknown = sorted(set(options) - set(defaults))
-    if unknown:
-        raise ValueError(f"unknown option {', '.join(unknown)} (known: {', '.join(sorted(defaults))})")
-    return {**defaults, **options}
-
-
-def require_positive_int(options: dict, *keys: str) -> None:
-    """ValueError naming the first of `keys` whose value is not a positive integer (a whole float counts)."""
-    for key in keys:
-        v = options[key]
-        if int(v) != v or v < 1:
-            raise ValueError(f"{key} must be a positive integer, got {v!r}")
-
-
-def score(tracker: Tracker, goal: np.ndarray, us: list[np.ndarray]) -> list[float]:
-    """Render `us` in one batch (cut to the renders left in the budget), return their pixel losses against
-    the prepared `goal` and offer each to the tracker. May return fewer losses than `us` (budget)."""
-    left = tracker.left()
-    if left is not None:
-        us = us[:max(left, 0)]
-    if not us:
-        return []
-    imgs = tracker.render(us)
-    if len(imgs) != len(us):
-        raise RuntimeError(f"render returned {len(imgs)} images for {len(us)} poses")
-    losses = []
-    for u, img in zip(us, imgs):
-        p = prepare(img)
-        if p.shape != goal.shape:
-            raise ValueError(f"render is {img.shape[1]}x{img.shape[0]} but the target is "
-                             f"{goal.shape[1]}x{goal.shape[0]}: resample the target to the registration's resolution")
-        loss = pixel_loss(p, goal)
-        tracker.offer(u, loss)
-        losses.append(loss)
-    return losses
-
-
-def start_point(space: ControlSpace, init: np.ndarray | None) -> np.ndarray:
-    """(C, 6) float copy of init (default space.neutral()), free axes clipped to [0, 1]."""
-    u = space.neutral() if init is None else np.array(init, np.float64).reshape(space.shape)
-    return np.where(space.free, np.clip(u, 0.0, 1.0), u)
+    passes: int = Field(2, ge=1)  # walks over all controls
+    start_interval: float = Field(1.0, gt=0, le=1)  # interval width of the first pass, in the unit range
+    min_step: float = Field(1.0 / 64, gt=0, le=1)  # an axis stops when its interval is below this width
+    pass_shrink: float = Field(0.5, gt=0, le=1)  # pass p starts with start_interval * pass_shrink**p
+    reuse_centre: bool = True  # do not re-render the centre (its loss is known)
 
 
 def impact_order(names: list[str], tree) -> list[int]:
@@ -111,20 +69,14 @@ def impact_order(names: list[str], tree) -> list[int]:
 
 
 class Method:
-    """The approximator (module docstring). Options: see DEFAULTS; unknown ones raise ValueError."""
+    """The approximator (module docstring). Options: `Options`; unknown ones raise ValueError. The context's
+    impact tree orders the controls (no context: the space's order)."""
 
     name = "approximator"
 
-    def __init__(self, **options):
-        self.options = check_options(options, DEFAULTS)
-        o = self.options
-        require_positive_int(o, "passes")
-        if not 0 < o["start_interval"] <= 1:
-            raise ValueError(f"start_interval must be in (0, 1], got {o['start_interval']!r}")
-        if not 0 < o["min_step"] <= 1:
-            raise ValueError(f"min_step must be in (0, 1], got {o['min_step']!r}")
-        if not 0 < o["pass_shrink"] <= 1:
-            raise ValueError(f"pass_shrink must be in (0, 1], got {o['pass_shrink']!r}")
+    def __init__(self, ctx: RegContext | None = None, **options):
+        self.options = Options.parse(options)
+        self.impact_tree = ctx.impact_tree if ctx is not None else None
 
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
             init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
@@ -140,21 +92,21 @@ class Method:
         # the head row first (every control hangs below it), the other bone rows in impact-tree order, then the
         # shape-key rows (not in the tree)
         nb, head = space.n_bones, getattr(space, "head_row", None)
-        order = impact_order(space.names[:nb], o["impact_tree"]) + list(range(nb, len(space.names)))
+        order = impact_order(space.names[:nb], self.impact_tree) + list(range(nb, len(space.names)))
         if head is not None:
             order = [head] + [i for i in order if i != head]
-        for p in range(int(o["passes"])):
-            w0 = o["start_interval"] * o["pass_shrink"] ** p
+        for p in range(int(o.passes)):
+            w0 = o.start_interval * o.pass_shrink ** p
             for c in order:
                 for a in np.flatnonzero(space.free[c]):
                     w = w0
-                    while w >= o["min_step"]:
+                    while w >= o.min_step:
                         if (why := tracker.exhausted()) is not None:
                             return tracker.result(why)
                         centre = u[c, a]
                         points = [float(np.clip(centre - w / 2, 0, 1)), centre, float(np.clip(centre + w / 2, 0, 1))]
                         points = list(dict.fromkeys(points))  # a bound clips a candidate onto the centre
-                        if o["reuse_centre"]:
+                        if o.reuse_centre:
                             points.remove(centre)
                         cands = []
                         for v in points:

@@ -64,12 +64,31 @@ import torch.nn.functional as Fn
 
 from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods.autoencoder_model import IMAGE, Decoder, Encoder, decoder_loss, encoder_loss
-from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from pydantic import Field
+
+from rigfit_trainer.methods.base import Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker
 from rigfit_trainer.params import ControlSpace
 
-DEFAULTS = {"lr": 2e-3, "decoder_lr": 1e-3, "width": 1.0, "preview_every": 10, "seed": 0, "threads": 2,
-            "max_grad_norm": 1.0, "patience": None, "z_max": 5.0,
-            "residual": False, "warmup": 0, "warmup_spread": 0.5, "warmup_steps": 100, "replay": 0}
+
+class Options(MethodOptions):
+    """The autoencoder's options (module docstring; docs/contract.md "Job options")."""
+
+    lr: float = Field(2e-3, gt=0)
+    decoder_lr: float = Field(1e-3, gt=0)
+    width: float = Field(1.0, gt=0)
+    preview_every: int = Field(10, ge=1)
+    seed: int = 0
+    threads: int = Field(2, ge=1)
+    max_grad_norm: float | None = 1.0
+    patience: int | None = Field(None, ge=1)
+    z_max: float = Field(5.0, gt=0)
+    residual: bool = False
+    warmup: int = Field(0, ge=0)
+    warmup_spread: float = 0.5
+    warmup_steps: int = Field(100, ge=0)
+    replay: int = Field(0, ge=0)
+
+
 EXTENDED = {"width": 0.5, "residual": True, "warmup": 256, "warmup_spread": 0.5, "warmup_steps": 100,
             "replay": 7, "lr": 1e-3}  # see the module docstring
 WARMUP_BATCH = 16  # decoder pairs per warm-up step
@@ -87,24 +106,8 @@ def to_net(img: np.ndarray) -> torch.Tensor:
 class Method:
     name = "autoencoder"
 
-    def __init__(self, **options):
-        unknown = sorted(set(options) - set(DEFAULTS))
-        if unknown:
-            raise ValueError(f"unknown option(s) for autoencoder: {', '.join(unknown)} "
-                             f"(known: {', '.join(sorted(DEFAULTS))})")
-        o = {**DEFAULTS, **options}
-        for key in ("lr", "decoder_lr", "width", "z_max"):
-            if not float(o[key]) > 0:
-                raise ValueError(f"autoencoder option {key} must be > 0, got {o[key]!r}")
-        for key in ("preview_every", "threads"):
-            if int(o[key]) < 1:
-                raise ValueError(f"autoencoder option {key} must be >= 1, got {o[key]!r}")
-        for key in ("warmup", "warmup_steps", "replay"):
-            if int(o[key]) < 0:
-                raise ValueError(f"autoencoder option {key} must be >= 0, got {o[key]!r}")
-        if o["patience"] is not None and int(o["patience"]) < 1:
-            raise ValueError(f"autoencoder option patience must be >= 1 or None, got {o['patience']!r}")
-        self.options = o
+    def __init__(self, ctx: RegContext | None = None, **options):
+        self.options = Options.parse(options)
         self.history: list[dict] = []  # per iteration: pixel, encoder, decoder, image, step, penalty
 
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
@@ -114,10 +117,10 @@ class Method:
         seconds or iterations limit, no stop event and no patience: it would never return)."""
         o = self.options
         if (budget.renders is None and budget.seconds is None and budget.iterations is None and stop is None
-                and o["patience"] is None):
+                and o.patience is None):
             raise ValueError("autoencoder needs a bounded budget, a stop event or patience")
         threads_before = torch.get_num_threads()
-        torch.set_num_threads(int(o["threads"]))
+        torch.set_num_threads(int(o.threads))
         try:
             return self._fit(target, space, render, budget, init, progress, stop)
         finally:
@@ -126,8 +129,8 @@ class Method:
     def _fit(self, target, space, render, budget, init, progress, stop) -> FitResult:
         o = self.options
         tracker = Tracker(render, budget, stop, progress)
-        torch.manual_seed(int(o["seed"]))
-        self._rng = np.random.default_rng(int(o["seed"]))
+        torch.manual_seed(int(o.seed))
+        self._rng = np.random.default_rng(int(o.seed))
         C = space.shape[0]
         free = torch.from_numpy(space.free.reshape(1, -1))  # (1, C*6) bool
         u_neutral = torch.from_numpy(space.u_neutral.reshape(1, -1).astype(np.float32))  # (1, C*6)
@@ -136,12 +139,12 @@ class Method:
 
         T_native = prepare(target)  # (H, W) in [0, 1]
         T = to_net(T_native)  # (1, 1, 256, 256)
-        enc, dec = Encoder(C, width=o["width"]), Decoder(C, width=o["width"])
+        enc, dec = Encoder(C, width=o.width), Decoder(C, width=o.width)
         enc.start_at(torch.from_numpy(u0.reshape(-1).astype(np.float32)))
-        opt_e = torch.optim.Adamax(enc.parameters(), lr=o["lr"])
-        opt_d = torch.optim.Adam(dec.parameters(), lr=o["decoder_lr"])
+        opt_e = torch.optim.Adamax(enc.parameters(), lr=o.lr)
+        opt_d = torch.optim.Adam(dec.parameters(), lr=o.decoder_lr)
         enc_params, dec_params = list(enc.parameters()), list(dec.parameters())
-        if o["residual"]:
+        if o.residual:
             dec.make_residual()
         base = None  # (1, 1, 256, 256) the first render (init's), for the residual decoder
         seen_t: list[torch.Tensor] = []  # (C*6,) each: every rendered encoding
@@ -158,18 +161,18 @@ class Method:
                 seen_R.append(to_net(R_native)[0])
             return imgs, losses
 
-        n_warm = int(o["warmup"]) if tracker.left() is None else min(int(o["warmup"]), tracker.left() - 1)
+        n_warm = int(o.warmup) if tracker.left() is None else min(int(o.warmup), tracker.left() - 1)
         if n_warm > 0 and tracker.exhausted() is None:
-            spread = float(o["warmup_spread"])
+            spread = float(o.warmup_spread)
             us = [u0] + [np.where(space.free, np.clip(u0 + self._rng.uniform(-spread, spread, u0.shape), 0, 1),
                                   space.u_neutral) for _ in range(n_warm - 1)]
             for i in range(0, len(us), WARMUP_CHUNK):  # the pool takes <= 256 poses a batch
                 if tracker.exhausted() is not None:
                     break
                 observe(us[i:i + WARMUP_CHUNK])
-            base = seen_R[0][None] if o["residual"] else None
+            base = seen_R[0][None] if o.residual else None
             ts, Rs = torch.stack(seen_t), torch.stack(seen_R)  # (N, C*6), (N, 1, 256, 256)
-            for _ in range(int(o["warmup_steps"])):
+            for _ in range(int(o.warmup_steps)):
                 if tracker.exhausted() is not None:
                     break
                 idx = torch.from_numpy(self._rng.choice(len(ts), size=min(WARMUP_BATCH, len(ts)), replace=False))
@@ -182,7 +185,7 @@ class Method:
         since_best, stopped = 0, None
         while True:
             stopped = tracker.exhausted()
-            if stopped is None and o["patience"] is not None and since_best >= int(o["patience"]):
+            if stopped is None and o.patience is not None and since_best >= int(o.patience):
                 stopped = "converged"
             if stopped is not None:
                 break
@@ -193,10 +196,10 @@ class Method:
             (img,), (pixel,) = observe([u])  # (H, W, 3) uint8 Blender render, its pixel loss
             since_best = 0 if tracker.best_loss < before else since_best + 1
             R = seen_R[-1][None]  # (1, 1, 256, 256), a constant: no gradient through Blender
-            if o["residual"] and base is None:
+            if o.residual and base is None:
                 base = R
 
-            k = min(int(o["replay"]), len(seen_t) - 1)
+            k = min(int(o.replay), len(seen_t) - 1)
             if k > 0:  # extension: k earlier pairs decoded in the same batch
                 idx = self._rng.choice(len(seen_t) - 1, size=k, replace=False)
                 t_all = torch.cat([t2, torch.stack([seen_t[i] for i in idx])])  # (1 + k, C*6)
@@ -205,14 +208,14 @@ class Method:
                 t_all, R_all = t2, R
             F_all = dec(t_all, base)  # (1 + k, 1, 256, 256)
             z_free = torch.where(free, z2, torch.zeros_like(z2))  # Upsilon only on free axes
-            le, parts = encoder_loss(T, F_all[:1], R, t2.detach() if t1 is None else t1, t2, z_free, o["z_max"])
+            le, parts = encoder_loss(T, F_all[:1], R, t2.detach() if t1 is None else t1, t2, z_free, o.z_max)
             ld = decoder_loss(F_all, R_all)
             opt_e.zero_grad(set_to_none=True)
             opt_d.zero_grad(set_to_none=True)
             torch.autograd.backward(le, inputs=enc_params, retain_graph=True)  # reaches the encoder through F
             torch.autograd.backward(ld, inputs=dec_params)  # the decoder learns only from its own loss
-            if o["max_grad_norm"] is not None:
-                torch.nn.utils.clip_grad_norm_(enc_params, float(o["max_grad_norm"]))
+            if o.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(enc_params, float(o.max_grad_norm))
             opt_e.step()
             opt_d.step()
             t1 = t2.detach()
@@ -221,7 +224,7 @@ class Method:
             losses = {"pixel": pixel, "encoder": float(le.detach()), "decoder": float(ld.detach()) / len(R_all),
                       **parts}
             self.history.append(losses)
-            if tracker.progress is not None and tracker.iterations % int(o["preview_every"]) == 0:
+            if tracker.progress is not None and tracker.iterations % int(o.preview_every) == 0:
                 tracker.progress(Progress(tracker.iterations, tracker.renders, tracker.best_loss, losses, img))
 
         result = tracker.result(stopped)

@@ -28,32 +28,29 @@ from collections.abc import Callable
 
 import numpy as np
 
+from pydantic import Field, StrictInt
+
 from rigfit_trainer.imaging import prepare
-from rigfit_trainer.methods.approximator import check_options, score, start_point
-from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from rigfit_trainer.methods.base import (Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker,
+                                         score, start_point)
 from rigfit_trainer.params import ControlSpace
 
-DEFAULTS = {
-    "sigma0": 0.25,  # initial step, in the unit range
-    "seed": 1,  # positive int
-    "popsize": None,  # None: cma's default 4 + floor(3 ln dim)
-}
+
+class Options(MethodOptions):
+    """CMA-ES's options (docs/contract.md "Job options")."""
+
+    sigma0: float = Field(0.25, gt=0)  # initial step, in the unit range
+    seed: StrictInt = Field(1, ge=1)  # a positive int (cma would take 0 as "seed from the clock")
+    popsize: int | None = Field(None, ge=2)  # None: cma's default 4 + floor(3 ln dim)
 
 
 class Method:
-    """CMA-ES (module docstring). Options: see DEFAULTS; unknown ones raise ValueError."""
+    """CMA-ES (module docstring). Options: `Options`; unknown ones raise ValueError. Needs no context."""
 
     name = "cmaes"
 
-    def __init__(self, **options):
-        self.options = check_options(options, DEFAULTS)
-        o = self.options
-        if not isinstance(o["seed"], (int, np.integer)) or isinstance(o["seed"], bool) or o["seed"] < 1:
-            raise ValueError(f"seed must be a positive integer, got {o['seed']!r}")
-        if not o["sigma0"] > 0:
-            raise ValueError(f"sigma0 must be positive, got {o['sigma0']!r}")
-        if o["popsize"] is not None and (int(o["popsize"]) != o["popsize"] or o["popsize"] < 2):
-            raise ValueError(f"popsize must be an integer >= 2 or None, got {o['popsize']!r}")
+    def __init__(self, ctx: RegContext | None = None, **options):
+        self.options = Options.parse(options)
 
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
             init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
@@ -79,16 +76,16 @@ class Method:
             u[free] = np.clip(x, 0.0, 1.0)
             return u
 
-        rng = np.random.default_rng(int(o["seed"]))
+        rng = np.random.default_rng(int(o.seed))
         opts = {"bounds": [0.0, 1.0], "seed": np.nan, "randn": lambda *shape: rng.standard_normal(shape),
                 "verbose": -9, "verb_disp": 0, "verb_log": 0}
-        if o["popsize"] is not None:
-            opts["popsize"] = int(o["popsize"])
+        if o.popsize is not None:
+            opts["popsize"] = int(o.popsize)
         if space.dim == 1:  # cma needs dim >= 2 for its sampler: add a dummy coordinate that is ignored
-            es = cma.CMAEvolutionStrategy(np.append(base[free], 0.5), o["sigma0"], opts)
+            es = cma.CMAEvolutionStrategy(np.append(base[free], 0.5), o.sigma0, opts)
             unpad = lambda x: np.asarray(x)[:1]  # noqa: E731
         else:
-            es = cma.CMAEvolutionStrategy(base[free], o["sigma0"], opts)
+            es = cma.CMAEvolutionStrategy(base[free], o.sigma0, opts)
             unpad = np.asarray
         while not es.stop():
             if (why := tracker.exhausted()) is not None:

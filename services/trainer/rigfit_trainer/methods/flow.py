@@ -1,12 +1,12 @@
 """Method "flow": dense optical flow to the target, a robust Gauss-Newton solve through the rig model with
 a 2D stabilisation of the head, render-in-the-loop refinement.
 
-    Method(reg_dir=folder, passes=8).fit(target, space, render, budget, init=u0)
+    Method(RegContext.load(reg_dir), passes=8).fit(target, space, render, budget, init=u0)
 
-Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true): the method
-receives only `space`, so the registration folder comes as the option `reg_dir` (fit.method_for sets it from
-the registration; a job cannot). Without it, or for a rig whose model is not exact, the method refuses with
-ValueError (use "approximator").
+Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true), found
+through the registration context (methods.base.RegContext; pipeline.build_method passes it). Without a
+context, or for a rig whose model is not exact, the method refuses with ValueError (use "approximator").
+Options: methods/flow_options.py (FlowOptions).
 
 State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
 (p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
@@ -64,61 +64,20 @@ from collections.abc import Callable
 import numpy as np
 
 from rigfit_trainer.imaging import pixel_loss, prepare
-from rigfit_trainer.methods.approximator import check_options, require_positive_int, start_point
-from rigfit_trainer.methods.base import Budget, FitResult, Progress, RenderFn, Tracker
+from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
+from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
 
-DEFAULTS = {
-    "reg_dir": None,  # the registration folder (rig_model.npz, registration.json): fit.py / daemon.py pass it
-    "passes": 8,  # flow + solve + render rounds at most
-    "lm_iters": 30,  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
-    "huber": 1.0,  # px: robust loss threshold on the 2D reprojection residual
-    "prior": 3e-2,  # px^2 per unit u^2: pull of each free parameter toward the start point
-    "blur": 1.5,  # Gaussian sigma (px) before flow; 0: none
-    "dis_preset": "medium",  # OpenCV DIS preset: ultrafast, fast, medium
-    "fb_tol": 1.5,  # px: forward-backward flow consistency tolerance (0 or None: no check)
-    "vis_cell": 3,  # px: z-buffer cell size for vertex visibility
-    "vis_depth": 0.02,  # face heights: depth tolerance behind the frontmost vertex of a cell neighbourhood
-    "face_tol": 1e-4,  # face heights: a vertex that a free axis moves by more is a face vertex
-    "min_gain": 0.0,  # an accepted pass lowering the pixel loss by less than this fraction ends the fit
-    "warm_min_gain": 0.02,  # the same for a fit that starts away from neutral (previous frame, start encoder)
-    "min_step": 1e-3,  # a solve moving no parameter by more than this ends the fit ("converged")
-    "fd_step": 1e-4,  # finite-difference step in u
-    "max_points": 1500,  # correspondences per solve at most (an even subsample of the valid ones)
-    "aperture": 1.0,  # structure-tensor weighting of the residual (x its median trace); 0: plain 2D residual
-    "tensor_sigma": 2.0,  # px: structure tensor window
-    "stab_min_px": 0.5,  # px: a stabilisation that moves the face by less is noise (kept as it was)
-    "similarity": 1,  # 1: solve a 2D similarity of the whole image beside the controls (stabilisation); 0: none
-    "head_sim_prior": 3e-3,  # per px^2: the similarity's pull to 0 when solved jointly with a head row
-    "frame_agree": 0.6,  # share of the points whose flow agrees on one shift for it to be the frame's (0: off)
-    "frame_tol": 0.75,  # px: a point agrees with a shift when its flow is this close to it
-    "prealign": 0.5,  # below this share of visible solve points with a usable flow: align the image first (0: off)
-}
-PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 class Method:
     """Dense flow + robust LM through the rig model + render-in-the-loop refinement (module docstring)."""
 
     name = "flow"
 
-    def __init__(self, **options):
-        self.options = check_options(options, DEFAULTS)
-        o = self.options
-        require_positive_int(o, "passes", "lm_iters")
-        if o["dis_preset"] not in PRESETS:
-            raise ValueError(f"dis_preset must be one of {', '.join(PRESETS)}, got {o['dis_preset']!r}")
-        if int(o["max_points"]) != o["max_points"] or o["max_points"] < 3:
-            raise ValueError(f"max_points must be an integer >= 3, got {o['max_points']!r}")
-        for k in ("huber", "vis_cell", "vis_depth", "fd_step"):
-            if not o[k] > 0:
-                raise ValueError(f"{k} must be > 0, got {o[k]!r}")
-        for k in ("prior", "blur", "aperture", "tensor_sigma", "face_tol", "min_step", "min_gain", "warm_min_gain",
-                  "head_sim_prior", "frame_agree", "frame_tol", "prealign"):
-            if not o[k] >= 0:
-                raise ValueError(f"{k} must be >= 0, got {o[k]!r}")
-        if o["fb_tol"] is not None and o["fb_tol"] < 0:
-            raise ValueError(f"fb_tol must be >= 0 or None, got {o['fb_tol']!r}")
+    def __init__(self, ctx: RegContext | None = None, **options):
+        self.options = FlowOptions.parse(options)
+        self.ctx = ctx
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -134,18 +93,18 @@ class Method:
             world = s.full(torch.as_tensor(u[None]))[0]
             q_all = s.full.project(world).numpy()
         px_all = apply_similarity(sim, q_all, s.centre)
-        vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o["vis_cell"]),
-                          o["vis_depth"] * s.face_height)
-        a = normalised_gray(view, o["blur"])
-        b = normalised_gray(target, o["blur"])
-        dis = cv2.DISOpticalFlow_create(PRESETS[o["dis_preset"]])
+        vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o.vis_cell),
+                          o.vis_depth * s.face_height)
+        a = normalised_gray(view, o.blur)
+        b = normalised_gray(target, o.blur)
+        dis = cv2.DISOpticalFlow_create(o.preset)
         fwd = dis.calc(a, b, None)
-        bwd = dis.calc(b, a, None) if o["fb_tol"] else None
+        bwd = dis.calc(b, a, None) if o.fb_tol else None
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
         # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
         ix, iy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-        sig = float(o["tensor_sigma"])
+        sig = float(o.tensor_sigma)
         tensor = np.dstack([cv2.GaussianBlur(t, (0, 0), sig) for t in (ix * ix, ix * iy, iy * iy)])
 
         def points(rows: np.ndarray):  # (indices into rows, goals, M) of the usable points among rows
@@ -154,27 +113,27 @@ class Method:
             ok = vis_all[rows] & np.isfinite(f).all(axis=1)
             if bwd is not None:
                 err = np.linalg.norm(f + sample_field(bwd, p + f), axis=1)
-                ok &= err <= o["fb_tol"] + 0.05 * np.linalg.norm(f, axis=1)
+                ok &= err <= o.fb_tol + 0.05 * np.linalg.norm(f, axis=1)
             t = sample_field(tensor, p)  # (N, 3): xx, xy, yy
             tens = np.stack([np.stack([t[:, 0], t[:, 1]], -1), np.stack([t[:, 1], t[:, 2]], -1)], -2)
             tr = t[:, 0] + t[:, 2]
             ok &= tr > 1e-12
             idx = np.flatnonzero(ok)
-            if len(idx) > o["max_points"]:
-                idx = idx[np.linspace(0, len(idx) - 1, int(o["max_points"])).round().astype(np.int64)]
-            if o["aperture"] and len(idx):
-                c = float(np.median(tr[idx])) * float(o["aperture"])
+            if len(idx) > o.max_points:
+                idx = idx[np.linspace(0, len(idx) - 1, int(o.max_points)).round().astype(np.int64)]
+            if o.aperture and len(idx):
+                c = float(np.median(tr[idx])) * float(o.aperture)
                 mats = tens[idx] / (tr[idx] + c)[:, None, None]
             else:
                 mats = np.broadcast_to(np.eye(2), (len(idx), 2, 2)).copy()
             return idx, (p + f)[idx], mats
 
-        rows = s.solve_rows(o["face_tol"])
+        rows = s.solve_rows(o.face_tol)
         idx, goal, mats = points(rows)
         self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
-        if o["similarity"] > 0 and len(anchor):
+        if o.similarity > 0 and len(anchor):
             r_idx, r_goal, r_mats = points(anchor)
             if len(r_idx) >= 20 or not s.has_head:  # no head row: fewer than 20 hold S (_stabilise)
                 rigid = (q_all[anchor][r_idx], r_goal, r_mats)
@@ -187,11 +146,11 @@ class Method:
         if at least `frame_agree` of the points move within `frame_tol` px of it (a jaw or a smile moves a
         minority; a turn of the head spreads the flow); else None."""
         f, o = self._flow, self.options
-        if not o["frame_agree"] or len(f) < 20:
+        if not o.frame_agree or len(f) < 20:
             return None
         t = np.median(f, axis=0)
-        agree = float(np.mean(np.linalg.norm(f - t, axis=1) <= o["frame_tol"]))
-        return t if agree >= o["frame_agree"] and np.linalg.norm(t) >= o["stab_min_px"] else None
+        agree = float(np.mean(np.linalg.norm(f - t, axis=1) <= o.frame_tol))
+        return t if agree >= o.frame_agree and np.linalg.norm(t) >= o.stab_min_px else None
 
     def _stabilise(self, s: FlowSetup, sim: np.ndarray, rigid) -> np.ndarray:
         """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
@@ -206,7 +165,7 @@ class Method:
                         np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
         rhs = goal - q  # model: p = q + J sim
         x = sim.astype(np.float64).copy()
-        delta = float(self.options["huber"])
+        delta = float(self.options.huber)
         for _ in range(5):
             res = np.einsum("nad,d->na", jac, x) - rhs
             r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
@@ -215,14 +174,14 @@ class Method:
             hess = np.einsum("nad,nae->de", jac, mj) + 1e-6 * np.diag([1, 1, s.scale_px ** 2, s.scale_px ** 2])
             x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
         change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
-        if change.max() < float(self.options["stab_min_px"]):
+        if change.max() < float(self.options.stab_min_px):
             return sim
         # the anchors must agree on it: where the moving head covers or uncovers some of them (the neck and
         # collar of a warped frame), their flow is the head's, and a similarity fitted to it is not the frame's
         res = np.einsum("nad,d->na", jac, x) - rhs
         r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-        agree = float(np.mean(r <= 2.0 * float(self.options["frame_tol"])))
-        return x if not self.options["frame_agree"] or agree >= float(self.options["frame_agree"]) else sim
+        agree = float(np.mean(r <= 2.0 * float(self.options.frame_tol)))
+        return x if not self.options.frame_agree or agree >= float(self.options.frame_agree) else sim
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False,
@@ -236,9 +195,9 @@ class Method:
         fi = np.argwhere(free)
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
         d, n = len(x), max(len(idx), 1)
-        lam, h, delta = float(o["prior"]), float(o["fd_step"]), float(o["huber"])
-        sim_on = o["similarity"] > 0 and not fixed_sim
-        ls = float(o["head_sim_prior"]) if s.has_head else 1e-4  # with a head row: the head moves first
+        lam, h, delta = float(o.prior), float(o.fd_step), float(o.huber)
+        sim_on = o.similarity > 0 and not fixed_sim
+        ls = float(o.head_sim_prior) if s.has_head else 1e-4  # with a head row: the head moves first
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
         sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
@@ -248,7 +207,7 @@ class Method:
         xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
         us = np.repeat(u[None], len(xs), axis=0)
         us[:, fi[:, 0], fi[:, 1]] = xs
-        qs = s.pixels(us, s.solve_rows(o["face_tol"])[idx])  # (D + 1, n, 2)
+        qs = s.pixels(us, s.solve_rows(o.face_tol)[idx])  # (D + 1, n, 2)
         jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
         q = qs[0]
         c = np.asarray(s.centre, np.float64)
@@ -283,7 +242,7 @@ class Method:
         sv = sim.astype(np.float64).copy()
         cur = terms(x, sv, False)[0]
         mu = 1e-4
-        for _ in range(int(o["lm_iters"])):
+        for _ in range(int(o.lm_iters)):
             _, hess, grad = terms(x, sv, True)
             improved = False
             for _ in range(6):
@@ -305,12 +264,12 @@ class Method:
             init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
             stop: threading.Event | None = None) -> FitResult:
         o = self.options
-        s = setup_for(o["reg_dir"], space)
+        s = setup_for(self.ctx, space)
         goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
-        min_gain = max(float(o["min_gain"]), float(o["warm_min_gain"]) if warm else 0.0)
+        min_gain = max(float(o.min_gain), float(o.warm_min_gain) if warm else 0.0)
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
@@ -344,13 +303,13 @@ class Method:
         aligned = None
         cur_view, cur_loss = view_of(cur, cur_sim)
         pending = None  # a candidate to render (backtrack) instead of solving
-        for k in range(int(o["passes"])):
+        for k in range(int(o.passes)):
             if (why := tracker.exhausted()) is not None:
                 return why, aligned
             if pending is None:
                 (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
-                if align and k == 0 and o["prealign"] > 0 and len(idx) < o["prealign"] * max(self.last["visible"], 1):
-                    aligned = align_rigid(s, cur_view, target, float(o["blur"]))
+                if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
+                    aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
                     return "converged", aligned
                 stab = self._stabilise(s, cur_sim, rigid)
@@ -362,7 +321,7 @@ class Method:
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
-                if moved < o["min_step"]:
+                if moved < o.min_step:
                     return "converged", aligned
             else:
                 (new, new_sim), pending = pending, None
@@ -375,8 +334,8 @@ class Method:
                     return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
-                if np.abs(half - cur)[space.free].max(initial=0.0) < o["min_step"] and \
-                        np.abs(half_sim - cur_sim).max() < o["min_step"]:
+                if np.abs(half - cur)[space.free].max(initial=0.0) < o.min_step and \
+                        np.abs(half_sim - cur_sim).max() < o.min_step:
                     return "converged", aligned
                 pending = (half, half_sim)
             tracker.report(pixel=tracker.best_loss, last=new_loss, **getattr(self, "last", {}))

@@ -1,6 +1,6 @@
 """Method flow's per-rig setup (cached per registration folder and control space) and its image-space helpers.
 
-`setup_for(reg_dir, space)` checks the registration has an exact rig model (ValueError otherwise, naming
+`setup_for(ctx, space)` checks the registration (a methods.base.RegContext) has an exact rig model (ValueError otherwise, naming
 what to do) and returns a FlowSetup: the torch rig model of the space, the face vertices (some facial control
 moves them), the rigid ones (no facial control moves them: what the 2D stabilisation is measured on), the
 static ones (not the head either: the body, the camera's anchor when the head is fitted), the face height,
@@ -23,14 +23,12 @@ _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> FlowSetup
 class FlowSetup:
     """Per rig model and control space: the torch rig model, face vertex rows, camera, background, face height."""
 
-    def __init__(self, reg_dir: Path, space: ControlSpace):
+    def __init__(self, reg, reg_dir: Path, space: ControlSpace):
         import torch
 
-        from rigfit_proto.registration import Registration
         from rigfit_proto.rig_model import RigModel
         from rigfit_trainer.rig_model import TorchRigModel
 
-        reg = Registration.load(reg_dir)
         self.camera = reg.camera.model_dump()
         self.background = np.asarray(reg.render.background, np.float64) * 255.0
         model = RigModel.load(reg_dir)
@@ -123,18 +121,16 @@ class FlowSetup:
         return -((world - m[:3, 3]) @ m[:3, :3])[:, 2]
 
 
-def setup_for(reg_dir, space: ControlSpace) -> FlowSetup:
-    """The cached FlowSetup of a registration folder, after checking it has an exact rig model (ValueError)."""
-    if reg_dir is None:
-        raise ValueError("method flow needs an exact rig model and the registration folder: pass the option "
-                         "reg_dir (or use approximator)")
-    from rigfit_proto.registration import Registration
+def setup_for(ctx, space: ControlSpace) -> FlowSetup:
+    """The cached FlowSetup of a registration context, after checking it has an exact rig model (ValueError)."""
+    if ctx is None:
+        raise ValueError("method flow needs an exact rig model and the registration context it comes with "
+                         "(RegContext; or use approximator)")
     from rigfit_proto.rig_model import FILENAME, RigModelError
 
-    folder = Path(reg_dir)
-    reg = Registration.load(folder)
+    folder = Path(ctx.folder)
     npz = folder / FILENAME
-    rm = reg.rig_model
+    rm = ctx.rig_model
     if rm is None or not rm.exact or not npz.is_file():
         why = ("registration.json has no rig_model (register again)" if rm is None else
                f"rig_model.exact is false ({rm.reason or 'max error ' + format(rm.max_error, '.2g') + ' m'})"
@@ -147,11 +143,10 @@ def setup_for(reg_dir, space: ControlSpace) -> FlowSetup:
         if len(_CACHE) > 4:
             _CACHE.clear()
         try:
-            _CACHE[key] = FlowSetup(folder, space)
+            _CACHE[key] = FlowSetup(ctx.registration, folder, space)
         except RigModelError as e:
             raise ValueError(f"method flow needs an exact rig model: {e}: use approximator") from None
     return _CACHE[key]
-
 
 
 def apply_similarity(sim: np.ndarray, pts: np.ndarray, centre: np.ndarray) -> np.ndarray:
