@@ -1,13 +1,13 @@
-"""The terminal progress of `rigfit fit`: a live bar on a terminal, one line per frame elsewhere.
+"""The terminal progress of `rigfit fit`: a live tqdm bar on a terminal, one line per frame elsewhere.
 
     bar = ProgressBar(total_frames, renders_per_frame, stream=sys.stderr)
     fit_frames(..., on_frame=bar.frame, on_progress=bar.progress)
     bar.close()
 
-On a TTY the bar line is redrawn in place (at most every `interval` seconds) with the frame count, the
-renders of the current frame against its budget, the best loss so far and an ETA from the mean seconds per
-finished frame; each finished frame also leaves a permanent line above it. Off a TTY (logs, CI, pipes) only
-the permanent per-frame lines are written, so logs stay readable.
+On a TTY a tqdm bar is redrawn in place (at most every `interval` seconds) with the frames done (the current
+frame counting by its renders against the budget), the renders and best loss of the current frame, and
+tqdm's elapsed time and ETA; each finished frame also leaves a permanent line above it (tqdm.write). Off a
+TTY (logs, CI, pipes) no bar is drawn: only the permanent per-frame lines are written, so logs stay readable.
 """
 
 from __future__ import annotations
@@ -16,20 +16,12 @@ import sys
 import time
 from typing import TextIO
 
-from .pipeline import FrameReport
+from tqdm import tqdm
+
 from .methods.base import Progress
+from .pipeline import FrameReport
 
-WIDTH = 24  # characters of the bar itself
-
-
-def _bar(fraction: float) -> str:
-    filled = int(round(max(0.0, min(1.0, fraction)) * WIDTH))
-    return "#" * filled + "-" * (WIDTH - filled)
-
-
-def _duration(seconds: float) -> str:
-    s = int(round(seconds))
-    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+FORMAT = "{bar:24}| {desc} [{elapsed}<{remaining}]"  # the bar line (tqdm bar_format)
 
 
 class ProgressBar:
@@ -41,58 +33,58 @@ class ProgressBar:
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty() if tty is None else tty
         self.interval = interval
-        self.done, self.seconds = 0, 0.0
+        self.done = 0
         self._last_draw = 0.0
-        self._drawn = False
+        self._bar = None
+        if self.tty:
+            self._bar = tqdm(total=total, file=self.stream, bar_format=FORMAT, leave=False, mininterval=interval,
+                             dynamic_ncols=True)
+            self._bar.set_description_str(self._status(None))
 
-    def line(self, p: Progress | None = None) -> str:
-        """The bar line (without control characters): frames done, the current frame's renders, ETA."""
-        frac = self.done / self.total if self.total else 0.0
-        if p is not None and self.renders and self.total:
-            frac += min(1.0, p.renders / self.renders) / self.total
+    def _status(self, p: Progress | None) -> str:
         of = f"/{self.total}" if self.total else ""
-        text = f"[{_bar(frac)}] {self.done}{of} frames"
+        text = f"{self.done}{of} frames"
         if p is not None:
             text += f"  frame {self.done + 1}: {p.renders}" + (f"/{self.renders}" if self.renders else "")
             text += f" renders, loss {p.loss:.5f}"
-        if self.done and self.total:
-            text += f"  ETA {_duration(self.seconds / self.done * (self.total - self.done))}"
         return text
 
-    def _draw(self, text: str) -> None:
-        self.stream.write("\r\x1b[2K" + text)
-        self.stream.flush()
-        self._drawn = True
-
-    def _clear(self) -> None:
-        if self._drawn:
-            self.stream.write("\r\x1b[2K")
-            self._drawn = False
-
     def progress(self, p: Progress) -> None:
-        """Called by a method now and then (iteration, renders, best loss)."""
-        if not self.tty:
+        """Called by a method now and then (iteration, renders, best loss): redraws the bar on a TTY."""
+        if self._bar is None:
             return
         now = time.monotonic()
-        if now - self._last_draw >= self.interval:
-            self._last_draw = now
-            self._draw(self.line(p))
+        if now - self._last_draw < self.interval:
+            return
+        self._last_draw = now
+        part = min(1.0, p.renders / self.renders) if self.renders else 0.0
+        self._bar.set_description_str(self._status(p), refresh=False)
+        self._advance(self.done + part)
+
+    def _advance(self, n: float) -> None:
+        """The bar to `n` frames (through tqdm.update, so its rate and ETA follow) and drawn."""
+        if n > self._bar.n:
+            self._bar.update(n - self._bar.n)
+        self._bar.refresh()
 
     def frame(self, r: FrameReport) -> None:
         """Called once per fitted frame: a permanent line, then the bar again."""
         self.done += 1
-        self.seconds += r.seconds
         of = f"/{self.total}" if self.total else ""
         gain = 1 - r.loss / r.neutral_loss if r.neutral_loss > 0 else 0.0
-        if self.tty:
-            self._clear()
-        self.stream.write(f"frame {r.n + 1}{of}  {r.source}  loss {r.loss:.5f} (neutral {r.neutral_loss:.5f}, "
-                          f"{100 * gain:.0f}% lower)  {r.renders} renders  {r.seconds:.1f} s\n")
-        if self.tty:
-            self._draw(self.line())
-        self.stream.flush()
+        line = (f"frame {r.n + 1}{of}  {r.source}  loss {r.loss:.5f} (neutral {r.neutral_loss:.5f}, "
+                f"{100 * gain:.0f}% lower)  {r.renders} renders  {r.seconds:.1f} s")
+        if self._bar is None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            return
+        self._bar.write(line, file=self.stream)
+        self._bar.set_description_str(self._status(None), refresh=False)
+        self._advance(self.done)
 
     def close(self) -> None:
-        if self.tty:
-            self._clear()
-            self.stream.flush()
+        """Takes the bar off the terminal (the per-frame lines stay)."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+        self.stream.flush()

@@ -36,13 +36,13 @@ from pydantic import Field
 
 from rigfit_trainer.imaging import prepare
 from rigfit_trainer.methods.base import (Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker,
-                                         score, start_point)
+                                         score, start_point, WholeInt)
 from rigfit_trainer.params import ControlSpace
 
 class Options(MethodOptions):
     """The approximator's options (docs/contract.md "Job options")."""
 
-    passes: int = Field(2, ge=1)  # walks over all controls
+    passes: WholeInt = Field(2, ge=1)  # walks over all controls
     start_interval: float = Field(1.0, gt=0, le=1)  # interval width of the first pass, in the unit range
     min_step: float = Field(1.0 / 64, gt=0, le=1)  # an axis stops when its interval is below this width
     pass_shrink: float = Field(0.5, gt=0, le=1)  # pass p starts with start_interval * pass_shrink**p

@@ -66,7 +66,8 @@ from rigfit_trainer.imaging import pixel_loss, prepare
 from rigfit_trainer.methods.autoencoder_model import IMAGE, Decoder, Encoder, decoder_loss, encoder_loss
 from pydantic import Field
 
-from rigfit_trainer.methods.base import Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker
+from rigfit_trainer.methods.base import (Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker,
+                                         WholeInt)
 from rigfit_trainer.params import ControlSpace
 
 
@@ -76,17 +77,17 @@ class Options(MethodOptions):
     lr: float = Field(2e-3, gt=0)
     decoder_lr: float = Field(1e-3, gt=0)
     width: float = Field(1.0, gt=0)
-    preview_every: int = Field(10, ge=1)
-    seed: int = 0
-    threads: int = Field(2, ge=1)
+    preview_every: WholeInt = Field(10, ge=1)
+    seed: WholeInt = 0
+    threads: WholeInt = Field(2, ge=1)
     max_grad_norm: float | None = 1.0
-    patience: int | None = Field(None, ge=1)
+    patience: WholeInt | None = Field(None, ge=1)
     z_max: float = Field(5.0, gt=0)
     residual: bool = False
-    warmup: int = Field(0, ge=0)
+    warmup: WholeInt = Field(0, ge=0)
     warmup_spread: float = 0.5
-    warmup_steps: int = Field(100, ge=0)
-    replay: int = Field(0, ge=0)
+    warmup_steps: WholeInt = Field(100, ge=0)
+    replay: WholeInt = Field(0, ge=0)
 
 
 EXTENDED = {"width": 0.5, "residual": True, "warmup": 256, "warmup_spread": 0.5, "warmup_steps": 100,

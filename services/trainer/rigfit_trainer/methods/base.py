@@ -13,8 +13,8 @@ A method never sees ground truth; it only compares renders with the target.
 
     Method(ctx, **options)   # ctx: the RegContext of the rig (None where a method needs nothing of it)
 
-Options are a frozen pydantic model per method (MethodOptions: defaults and bounds, parsed once in the
-constructor); an unknown name or a bad value raises a one-line ValueError. What a method takes from the
+Options are a frozen, strict pydantic model per method (MethodOptions: defaults and bounds, parsed once in
+the constructor); an unknown name or a bad value raises a one-line ValueError. What a method takes from the
 registration (its folder and rig model, the impact tree) comes in the RegContext, never as an option.
 Shared helpers: `start_point` (a method's start u) and `score` (render a batch, offer each to the Tracker).
 """
@@ -26,10 +26,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Annotated, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
 
 from rigfit_proto.job import Budget  # noqa: F401  (the job's per-frame budget, defined with the job options)
 from rigfit_proto.registration import Registration
@@ -63,10 +63,18 @@ class RegContext:
 M = TypeVar("M", bound="MethodOptions")
 
 
-class MethodOptions(BaseModel):
-    """A method's options: fields with defaults and bounds, frozen; `parse` is the one way in."""
+def _whole(v):
+    return int(v) if isinstance(v, float) and v.is_integer() else v
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+
+WholeInt = Annotated[int, BeforeValidator(_whole)]  # an integer option: a whole float (8.0) counts, "8" does not
+
+
+class MethodOptions(BaseModel):
+    """A method's options: fields with defaults and bounds, frozen and strict (no string is read as a
+    number, no number as a bool); `parse` is the one way in."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     @classmethod
     def parse(cls: type[M], options: dict) -> M:

@@ -28,11 +28,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from pydantic import Field, StrictInt
+from pydantic import Field
 
 from rigfit_trainer.imaging import prepare
 from rigfit_trainer.methods.base import (Budget, FitResult, MethodOptions, Progress, RegContext, RenderFn, Tracker,
-                                         score, start_point)
+                                         score, start_point, WholeInt)
 from rigfit_trainer.params import ControlSpace
 
 
@@ -40,8 +40,8 @@ class Options(MethodOptions):
     """CMA-ES's options (docs/contract.md "Job options")."""
 
     sigma0: float = Field(0.25, gt=0)  # initial step, in the unit range
-    seed: StrictInt = Field(1, ge=1)  # a positive int (cma would take 0 as "seed from the clock")
-    popsize: int | None = Field(None, ge=2)  # None: cma's default 4 + floor(3 ln dim)
+    seed: int = Field(1, ge=1)  # a positive int (cma would take 0 as "seed from the clock")
+    popsize: WholeInt | None = Field(None, ge=2)  # None: cma's default 4 + floor(3 ln dim)
 
 
 class Method:

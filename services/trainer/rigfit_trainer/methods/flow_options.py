@@ -10,7 +10,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from rigfit_trainer.methods.base import MethodOptions
+from rigfit_trainer.methods.base import MethodOptions, WholeInt
 
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 
@@ -18,8 +18,8 @@ PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET
 class FlowOptions(MethodOptions):
     """Flow's tuning (module docstring)."""
 
-    passes: int = Field(8, ge=1)  # flow + solve + render rounds at most
-    lm_iters: int = Field(30, ge=1)  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
+    passes: WholeInt = Field(8, ge=1)  # flow + solve + render rounds at most
+    lm_iters: WholeInt = Field(30, ge=1)  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
     huber: float = Field(1.0, gt=0)  # px: robust loss threshold on the 2D reprojection residual
     prior: float = Field(3e-2, ge=0)  # px^2 per unit u^2: pull of each free parameter toward the start point
     blur: float = Field(1.5, ge=0)  # Gaussian sigma (px) before flow; 0: none
@@ -32,7 +32,7 @@ class FlowOptions(MethodOptions):
     warm_min_gain: float = Field(0.02, ge=0)  # the same for a fit that starts away from neutral
     min_step: float = Field(1e-3, ge=0)  # a solve moving no parameter by more than this ends the fit ("converged")
     fd_step: float = Field(1e-4, gt=0)  # finite-difference step in u
-    max_points: int = Field(1500, ge=3)  # correspondences per solve at most (an even subsample of the valid ones)
+    max_points: WholeInt = Field(1500, ge=3)  # correspondences per solve at most (an even subsample of the valid ones)
     aperture: float = Field(1.0, ge=0)  # structure-tensor weighting of the residual (x its median trace); 0: plain
     tensor_sigma: float = Field(2.0, ge=0)  # px: structure tensor window
     stab_min_px: float = 0.5  # px: a stabilisation that moves the face by less is noise (kept as it was)
