@@ -22,6 +22,7 @@ from .methods.base import Progress
 from .pipeline import FrameReport
 
 FORMAT = "{bar:24}| {desc} [{elapsed}<{remaining}]"  # the bar line (tqdm bar_format)
+FORMAT_OPEN = "{desc} [{elapsed}]"  # the same without a total: no bar, no ETA
 
 
 class ProgressBar:
@@ -37,7 +38,7 @@ class ProgressBar:
         self._last_draw = 0.0
         self._bar = None
         if self.tty:
-            self._bar = tqdm(total=total, file=self.stream, bar_format=FORMAT, leave=False, mininterval=interval,
+            self._bar = tqdm(total=total, file=self.stream, bar_format=FORMAT if total else FORMAT_OPEN, leave=False, mininterval=interval,
                              dynamic_ncols=True)
             self._bar.set_description_str(self._status(None))
 
