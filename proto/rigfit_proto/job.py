@@ -10,8 +10,8 @@ none of them imports another for it. Pydantic only: no numpy, no torch, no bpy.
   rig with an exact rig model and FALLBACK_METHOD ("approximator", render-only) otherwise: `resolve_method`.
   `smoothing` > 0 smooths the finished sequence (rigfit_proto.smoothing, zero-phase). `head_motion` (default
   true) fits the head bone's rotation and location beside the facial controls and exports them; false fits
-  the face only. `method_options` may not set what the service fills in from the registration
-  (INTERNAL_METHOD_OPTIONS).
+  the face only. `method_options` may not name what a method takes from the registration (its registration
+  context in the trainer, INTERNAL_METHOD_OPTIONS: refused, never passed on).
 - Frame files: IMAGE_EXT, VIDEO_EXT, SEQUENCE_EXT (one GIF: a sequence like a video); MIN_SIDE..MAX_SIDE pixels
   a side.
 - States: JOB_STATES and FRAME_STATES with their allowed moves (TRANSITIONS); `check_transition(kind, old,
@@ -37,7 +37,7 @@ DEFAULT_METHOD = "flow"  # for rigs with an exact rig model (registration.json r
 FALLBACK_METHOD = "approximator"  # for the others
 DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
 MAX_DEPTH = 32  # nesting of the options JSON (method_options included); deeper is refused
-INTERNAL_METHOD_OPTIONS = frozenset({"reg_dir", "impact_tree"})  # filled in from the registration, never a job
+INTERNAL_METHOD_OPTIONS = frozenset({"reg_dir", "impact_tree"})  # the registration's, never a job's
 
 
 @dataclass

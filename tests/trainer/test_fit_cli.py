@@ -65,6 +65,7 @@ def test_fit_single_frame_to_fbx_with_expressiveness(targets, tmp_path):
     (["--method", "magic"], "magic"),
     (["--options", '{"smoothing": 2}'], "smoothing"),
     (["--options", '{"head_motion": "maybe"}'], "head_motion"),
+    (["--method", "approximator", "--options", '{"method_options": {"passes": "2"}}'], "method approximator: passes"),
 ])
 def test_fit_refuses_bad_options(targets, tmp_path, args, words):
     folder, frames = targets
