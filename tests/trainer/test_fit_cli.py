@@ -65,7 +65,6 @@ def test_fit_single_frame_to_fbx_with_expressiveness(targets, tmp_path):
     (["--method", "magic"], "magic"),
     (["--options", '{"smoothing": 2}'], "smoothing"),
     (["--options", '{"head_motion": "maybe"}'], "head_motion"),
-    (["--method", "approximator", "--options", '{"method_options": {"passes": "2"}}'], "method approximator: passes"),
 ])
 def test_fit_refuses_bad_options(targets, tmp_path, args, words):
     folder, frames = targets
@@ -73,6 +72,17 @@ def test_fit_refuses_bad_options(targets, tmp_path, args, words):
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rigfit: error:") and words in lines[0]
+    assert not (tmp_path / "a.json").exists()
+
+
+def test_fit_refuses_a_method_option_of_the_wrong_type(targets, tmp_path):
+    """Checked when the method is built (after the pool starts: its log line may come first)."""
+    folder, frames = targets
+    proc = rigfit("fit", folder, frames / "f1.png", "--out", tmp_path / "a.json", "--method", "approximator",
+                  "--options", '{"method_options": {"passes": "2"}}', timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("rigfit: error:")]
+    assert errors == ["rigfit: error: method approximator: passes: input should be a valid integer, got '2'"]
     assert not (tmp_path / "a.json").exists()
 
 
