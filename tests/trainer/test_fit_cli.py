@@ -75,6 +75,17 @@ def test_fit_refuses_bad_options(targets, tmp_path, args, words):
     assert not (tmp_path / "a.json").exists()
 
 
+def test_fit_refuses_a_method_option_of_the_wrong_type(targets, tmp_path):
+    """Checked when the method is built (after the pool starts: its log line may come first)."""
+    folder, frames = targets
+    proc = rigfit("fit", folder, frames / "f1.png", "--out", tmp_path / "a.json", "--method", "approximator",
+                  "--options", '{"method_options": {"passes": "2"}}', timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("rigfit: error:")]
+    assert errors == ["rigfit: error: method approximator: passes: input should be a valid integer, got '2'"]
+    assert not (tmp_path / "a.json").exists()
+
+
 def test_fit_refuses_unusable_frame_lists(targets, tmp_path):
     folder, _ = targets
     (tmp_path / "empty").mkdir()
