@@ -162,6 +162,23 @@ def draw_panel() -> dict:
     return {"log": log, "problems": problems}
 
 
+def failed_in_background(frames: str) -> str:
+    """fit_frames without wait and a wrong key: what the worker thread's failure leaves in the panel's message."""
+    runtime = sys.modules[ADDON + ".runtime"]
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+    key, prefs.api_key = prefs.api_key, "rk_wrong"
+    try:
+        call(bpy.ops.rigfit.fit_frames, filepath=frames, wait=False)
+        deadline = time.monotonic() + 60
+        while runtime.STATE["busy"] and time.monotonic() < deadline:
+            runtime.drain()
+            time.sleep(0.05)
+        runtime.drain()
+        return f"{runtime.STATE['message_error']}: {runtime.STATE['message']}"
+    finally:
+        prefs.api_key = key
+
+
 def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> None:
     bpy.ops.wm.read_userpref()  # what a stock Blender does at start (the pip bpy starts with factory prefs)
     bpy.ops.wm.open_mainfile(filepath=in_blend)
@@ -178,10 +195,11 @@ def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> 
     assigned = arm.animation_data.action.name
     background = fit_in_background(frames)
     panel = draw_panel()
+    background_error = failed_in_background(frames)
     bpy.ops.wm.save_as_mainfile(filepath=out_blend)
     bpy.ops.wm.open_mainfile(filepath=out_blend)
     json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned, "background": background,
-               "preview_size": preview_size, "panel": panel,
+               "preview_size": preview_size, "panel": panel, "background_error": background_error,
                "fps": bpy.context.scene.render.fps / bpy.context.scene.render.fps_base,
                "actions": dump_actions(),
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))

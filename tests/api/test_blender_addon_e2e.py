@@ -162,6 +162,8 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
     assert bg["progress"]["frames_done"] == 3 and "completed" in bg["message"], bg
     assert bg["returned_s"] < 2 < bg["total_s"], bg  # the operator did not wait for the job
     print(f"fit_frames(wait=False) returned in {bg['returned_s']:.2f} s; the job ended {bg['total_s']:.1f} s after")
+    failed = got["background_error"]  # a worker thread's failure: the server's one line, shown as an error
+    assert failed.startswith("True: ") and "check the API key" in failed and "\n" not in failed, failed
     panel = got["panel"]
     assert not panel["problems"], panel["problems"]
     texts = [entry[1] for entry in panel["log"] if entry[0] == "label"]

@@ -47,18 +47,11 @@ class RIGFIT_OT_fit_frames(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        arm = runtime.armature(context)
-        rig_id = arm.get(RIG_ID) if arm is not None else None
-        if not rig_id:
-            self.report({"ERROR"}, "send the armature first (rigfit: Send Rig): it has no rig id")
+        if (started := runtime.begin(self, context, RIG_ID)) is None:
             return {"CANCELLED"}
+        arm, rig_id, client = started
         if not self.filepath:
             self.report({"ERROR"}, "choose a video file or a folder of images")
-            return {"CANCELLED"}
-        try:
-            client = runtime.client()
-        except ApiError as e:
-            self.report({"ERROR"}, str(e))
             return {"CANCELLED"}
         path, opts, arm_name = bpy.path.abspath(self.filepath), options(self), arm.name
 

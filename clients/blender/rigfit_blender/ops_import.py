@@ -26,16 +26,9 @@ class RIGFIT_OT_import_animation(bpy.types.Operator):
     wait: bpy.props.BoolProperty(name="Wait", default=False)
 
     def execute(self, context):
-        arm = runtime.armature(context)
-        rig_id = arm.get(RIG_ID) if arm is not None else None
-        if not rig_id:
-            self.report({"ERROR"}, "send the armature first (rigfit: Send Rig): it has no rig id")
+        if (started := runtime.begin(self, context, RIG_ID)) is None:
             return {"CANCELLED"}
-        try:
-            client = runtime.client()
-        except ApiError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        arm, rig_id, client = started
         job_id, arm_name = self.job_id.strip(), arm.name
 
         def work(post):

@@ -41,15 +41,9 @@ class RIGFIT_OT_send_rig(bpy.types.Operator):
     wait: bpy.props.BoolProperty(name="Wait", description="block until registered (scripts)", default=False)
 
     def execute(self, context):
-        arm = runtime.armature(context)
-        if arm is None:
-            self.report({"ERROR"}, "select an armature (or a mesh it deforms) first")
+        if (started := runtime.begin(self, context)) is None:
             return {"CANCELLED"}
-        try:
-            client = runtime.client()
-        except ApiError as e:
-            self.report({"ERROR"}, str(e))
-            return {"CANCELLED"}
+        arm, _, client = started
         folder = tempfile.mkdtemp(prefix="rigfit-send-")
         try:
             path, warnings = write_rig(arm, folder)
@@ -115,7 +109,7 @@ class RIGFIT_OT_refresh(bpy.types.Operator):
             try:
                 h = client.health()
             except ApiError as e:
-                post(lambda: runtime.STATE.update(connection=str(e)))
+                post(lambda text=str(e): runtime.STATE.update(connection=text))
                 raise
             post(lambda: runtime.STATE.update(connection=f"ok: {h.get('workers', 0)} render workers"))
             client.jobs(state=None, pages=1)  # checks the key (health needs none)

@@ -48,6 +48,24 @@ def client() -> Client:
     return Client(*settings())
 
 
+def begin(op, context, rig_id_key: str | None = None):
+    """What an operator starts from: (the armature, its rig id, a client), or None once `op` has reported the
+    one-line reason (no armature; `rig_id_key` given and the armature has no rig id under it; no server)."""
+    arm = armature(context)
+    if arm is None:
+        op.report({"ERROR"}, "select an armature (or a mesh it deforms) first")
+        return None
+    rig_id = arm.get(rig_id_key) if rig_id_key else None
+    if rig_id_key and not rig_id:
+        op.report({"ERROR"}, "send the armature first (rigfit: Send Rig): it has no rig id")
+        return None
+    try:
+        return arm, rig_id, client()
+    except ApiError as e:
+        op.report({"ERROR"}, str(e))
+        return None
+
+
 def say(text: str, error: bool = False) -> None:
     STATE["message"], STATE["message_error"] = text, error
     print(f"rigfit: {'error: ' if error else ''}{text}")
@@ -74,9 +92,9 @@ def run(label: str, work, done, wait: bool):
         try:
             result = work(_MAIN.put)
         except ApiError as e:
-            _MAIN.put(lambda: _failed(str(e)))
+            _MAIN.put(lambda text=str(e): _failed(text))  # bound now: `e` is unset after the except block
         except Exception as e:  # noqa: BLE001 - a bug still ends as one line in the UI, never a traceback
-            _MAIN.put(lambda: _failed(f"{label} failed: {e.__class__.__name__}"))
+            _MAIN.put(lambda text=f"{label} failed: {e.__class__.__name__}": _failed(text))
         else:
             _MAIN.put(lambda: _finish(done, result))
 
