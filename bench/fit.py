@@ -216,7 +216,7 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
         extra = 1
     m = build_method(method, dict(run.args.method_options), run.ctx)
     res = m.fit(target, run.space, render, budget, init=init)
-    return {"start_gain": getattr(m, "start_gain", None), "start_gains": getattr(m, "start_gains", None),
+    return {"start_gain": getattr(m, "start_gain", None),
             "pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
             "stopped": res.stopped, "loss": float(res.loss), "iterations": int(res.iterations),
             "start": "encoder" if run.encoder is not None else "neutral"}

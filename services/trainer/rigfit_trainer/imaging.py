@@ -20,3 +20,12 @@ def prepare(img: np.ndarray) -> np.ndarray:
 def pixel_loss(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two prepared images."""
     return float(np.abs(a - b).mean())
+
+
+def affine_loss(view: np.ndarray, goal: np.ndarray) -> float:
+    """pixel_loss of the goal mapped onto the view by its best global gain and offset (least squares): what
+    the view leaves unexplained of the goal, blind to a colour or brightness change of the whole frame."""
+    a = np.stack([goal.ravel(), np.ones(goal.size)], axis=1).astype(np.float64)
+    coef = np.linalg.lstsq(a, view.ravel().astype(np.float64), rcond=None)[0]
+    return float(np.abs((a @ coef).reshape(view.shape) - view).mean())
+

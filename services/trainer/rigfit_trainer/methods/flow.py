@@ -63,7 +63,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rigfit_trainer.imaging import pixel_loss, prepare
+from rigfit_trainer.imaging import affine_loss, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
@@ -298,20 +298,19 @@ class Method:
 
     def _keep_start(self, s: FlowSetup, tracker: Tracker, goal: np.ndarray, u0: np.ndarray, start_img: list,
                     warm: bool) -> None:
-        """The start pose under the fit's similarity is a candidate too: a face change must explain more of the
-        frame than the similarity alone does. From neutral, one that lowers that loss by less than `keep_start`
-        (a fraction) is noise and the start is returned (`self.start_gain`: the fraction, None without one)."""
-        self.start_gain, self.start_gains = None, {}
-        if not start_img or tracker.best_u is None:
+        """A face change must explain the frame better than the start pose under the fit's similarity (the
+        frame's shift and scale alone) does. From neutral, a fit that lowers the colour-blind loss
+        (imaging.affine_loss) of that start by less than the fraction `keep_start` is noise: the start is the
+        fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
+        self.start_gain = None
+        if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
         view = s.warp(start_img[0], self.similarity)
-        a, b = prepare(view), prepare(tracker.best_image) if tracker.best_image is not None else None
-        loss = pixel_loss(a, goal)
-        self.start_gain = float((loss - tracker.best_loss) / max(loss, 1e-12))
-        if b is not None:
-            self.start_gains = {"plain": self.start_gain, **_gains(a, b, goal)}
+        start, best = affine_loss(prepare(view), goal), affine_loss(prepare(tracker.best_image), goal)
+        self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < float(self.options.keep_start):
-            tracker.best_u, tracker.best_loss, tracker.best_image = np.array(u0, copy=True), float(loss), view
+            tracker.best_u, tracker.best_image = np.array(u0, copy=True), view
+            tracker.best_loss = pixel_loss(prepare(view), goal)
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
@@ -361,20 +360,3 @@ class Method:
                 pending = (half, half_sim)
             tracker.report(pixel=tracker.best_loss, last=new_loss, **getattr(self, "last", {}))
         return "converged", aligned
-
-
-def _gains(start: np.ndarray, fit: np.ndarray, goal: np.ndarray) -> dict:
-    """Candidate statistics of how much more of the goal the fit explains than the start (prepared images)."""
-    def affine(x, y):  # y's best gain and offset onto x
-        A = np.stack([y.ravel(), np.ones(y.size)], 1)
-        c = np.linalg.lstsq(A, x.ravel(), rcond=None)[0]
-        return (A @ c).reshape(y.shape)
-    out = {}
-    ls, lf = np.abs(affine(start, goal) - start), np.abs(affine(fit, goal) - fit)
-    out["norm"] = float((ls.mean() - lf.mean()) / max(ls.mean(), 1e-12))
-    mask = np.abs(start - fit) > 2e-3
-    if mask.any():
-        out["masked"] = float((ls[mask].mean() - lf[mask].mean()) / max(ls[mask].mean(), 1e-12))
-        out["mask_px"] = int(mask.sum())
-    return out
-
