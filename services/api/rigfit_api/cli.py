@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--include", metavar="REGEX", help="bones to consider even if excluded by default")
     r.add_argument("--exclude", metavar="REGEX", help="bones never to use as controls")
     r.add_argument("--resolution", type=int, default=256, help="square render size in pixels (default 256)")
+    r.add_argument("--tweakers", action="store_true",
+                   help="a control rig's tweakers (e.g. Rigify's Face (Secondary) bones) are controls too")
 
     d = add("render", "render one pose through the same image path as neutral.png")
     d.add_argument("rig", metavar="RIG_OR_REG")
@@ -153,7 +155,7 @@ def _run(args: argparse.Namespace) -> int:
             raise RigfitError("--resolution must be between 16 and 4096")
         summary = commands.register(args.rig, args.out, armature=args.armature, head_bone=args.head_bone,
                                     include=args.include, exclude=args.exclude, resolution=args.resolution,
-                                    verbose=args.verbose)
+                                    tweakers=args.tweakers, verbose=args.verbose)
         print(json.dumps(summary, indent=2))
         for w in summary["warnings"]:
             print(f"rigfit: warning: {w}", file=sys.stderr)

@@ -17,7 +17,7 @@ import numpy as np
 
 from rigfit_proto.registration import Channels, ExcludedBone, FacialControl, SearchSpace
 
-from . import naming, search_space
+from . import control_rig, naming, search_space
 from .impact import impact_filename
 from .probe import probe_bones
 from .rigdata import own_weight
@@ -80,10 +80,15 @@ def location_scale(arm: bpy.types.Object, pb: bpy.types.PoseBone) -> float:
     return s if s > 1e-12 else 1.0
 
 
-def candidates(tree: naming.BoneTree, head: str, inc: re.Pattern | None,
-               exc: re.Pattern | None) -> tuple[list[str], list[ExcludedBone]]:
+def candidates(tree: naming.BoneTree, head: str, inc: re.Pattern | None, exc: re.Pattern | None,
+               facts: dict[str, control_rig.BoneFacts] | None = None,
+               tweakers: bool = False) -> tuple[list[str], list[ExcludedBone]]:
     """The bones below `head` worth probing, and those left out by name (--exclude, hair/tongue/teeth, a
-    control rig's DEF-/MCH-/ORG- machinery) with the reason; --include forces a bone back in."""
+    control rig's DEF-/MCH-/ORG- machinery) with the reason; --include forces a bone back in. Given the rig's
+    `facts` and a rig that looks like a control rig (control_rig.py), only what an animator keys stays
+    (tweakers only with `tweakers`); for any other rig `facts` changes nothing."""
+    if facts is not None and control_rig.looks_like_control_rig(facts):
+        return _control_rig_candidates(tree.descendants(head), inc, exc, facts, tweakers)
     below = tree.descendants(head)
     excluded: list[ExcludedBone] = []
     rigify_like = any(b.startswith("DEF-") for b in tree.parent) and any(not naming.is_mechanism(b) and
@@ -96,14 +101,43 @@ def candidates(tree: naming.BoneTree, head: str, inc: re.Pattern | None,
         forced = bool(inc and inc.search(b))
         reason = naming.name_exclusion(b)
         if reason is None and rigify_like and naming.is_mechanism(b):
-            reason = "control-rig mechanism bone (MCH-/ORG-)"
+            reason = _MECHANISM
         if reason is None and rigify_like and b.startswith("DEF-"):
-            reason = "deform bone of a control rig (DEF-): its controls move it"
+            reason = _DEF
         if reason and not forced:
             excluded.append(ExcludedBone(name=b, reason=reason))
         else:
             kept.append(b)
     return kept, excluded
+
+
+_MECHANISM = "control-rig mechanism bone (MCH-/ORG-)"
+_DEF = "deform bone of a control rig (DEF-): its controls move it"
+
+
+def _control_rig_candidates(below: list[str], inc: re.Pattern | None, exc: re.Pattern | None,
+                            facts: dict[str, control_rig.BoneFacts], tweakers: bool) -> tuple[list[str], list[ExcludedBone]]:
+    """A control rig's candidates: the name rules, then control_rig's rules, then the tweakers; the reasons in
+    the bone tree's order; --exclude wins over everything, --include over every other rule."""
+    reasons: dict[str, str] = {}
+    for b in below:
+        if exc and exc.search(b):
+            reasons[b] = "excluded by --exclude"
+            continue
+        if inc and inc.search(b):
+            continue
+        reason = naming.name_exclusion(b)
+        if reason is None and naming.is_mechanism(b):
+            reason = _MECHANISM
+        if reason is None and b.startswith("DEF-"):
+            reason = _DEF
+        reason = reason or control_rig.exclusion(facts[b])
+        if reason:
+            reasons[b] = reason
+    free = [facts[b] for b in below if b not in reasons and not (inc and inc.search(b))]
+    reasons.update(control_rig.tweaker_exclusions(free, tweakers))
+    kept = [b for b in below if b not in reasons]
+    return kept, [ExcludedBone(name=b, reason=reasons[b]) for b in below if b in reasons]
 
 
 def probe_controls(arm: bpy.types.Object, meshes: list[str], tree: naming.BoneTree, weighted: set[str],

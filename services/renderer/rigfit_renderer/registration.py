@@ -28,12 +28,13 @@ from rigfit_proto.registration import (
 )
 
 from . import controls as ctl
-from . import geometry, naming, skin_pattern, structure, textures
+from . import control_rig, geometry, naming, skin_pattern, structure, textures
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
 from .images import write_png
 from .impact import render_vertex_maps
 from .importer import ImportedRig, import_rig
+from .rig_facts import bone_facts
 from .rigdata import bone_tree, evaluated_positions, mesh_weights, own_weight, subtree_weight
 
 log = logging.getLogger("rigfit.renderer.registration")
@@ -70,15 +71,17 @@ class Framing:
 
 def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
                  head_bone: str | None = None, include: str | None = None, exclude: str | None = None,
-                 resolution: int = 256) -> Registration:
-    """Register a rig into `out_dir` (created). Raises RigImportError / RegistrationError on bad input."""
+                 resolution: int = 256, tweakers: bool = False) -> Registration:
+    """Register a rig into `out_dir` (created). `tweakers`: a control rig's tweakers are controls too
+    (control_rig.py). Raises RigImportError / RegistrationError on bad input."""
     out = Path(out_dir)
     inc, exc = _compile(include, "--include"), _compile(exclude, "--exclude")
     with tempfile.TemporaryDirectory(prefix="rigfit-import-") as tmp:
         rig = load(rig_path, tmp, armature, head_bone)
         head = find_head(rig, head_bone)
+        facts = bone_facts(rig.arm)
         probed = ctl.probe_controls(rig.arm, rig.meshes, rig.tree, rig.weighted, rig.base, head.height,
-                                    *ctl.candidates(rig.tree, head.bone, inc, exc))
+                                    *ctl.candidates(rig.tree, head.bone, inc, exc, facts, tweakers))
         framing = frame(rig, head, probed, resolution)
         facial = ctl.facial_controls(rig.arm, rig.tree, rig.weights, head.height, probed)
         if not facial:
@@ -87,6 +90,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         shape_keys = find_shape_keys(rig.meshes)
         settings = prepare_surfaces(rig, head)
         reg = document(rig_path, rig, head, probed, framing, facial, shape_keys, settings)
+        if control_rig.looks_like_control_rig(facts):  # plain rigs: the document exactly as before
+            reg.control_rig = {"tweakers": tweakers}
         save_scene(out, reg)
     engine = BlenderEngine()
     engine.load(out)
