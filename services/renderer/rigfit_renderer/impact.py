@@ -33,6 +33,30 @@ def impact_filename(bone: str, taken: set[str]) -> str:
     return f"impact/{name}.png"
 
 
+def freeze(scene: bpy.types.Scene) -> None:
+    """Bake every rendered mesh at the pose it shows now (its evaluated copy as plain data, at its world
+    matrix, no modifiers, no parent) and hide armatures from the render, so that a render no longer evaluates
+    the rig: the maps of a control rig render in half the time (docs/control_rigs.md), and the same pixels. A
+    mesh whose modifiers change its vertex count stays as it is (the maps are per vertex of the original), and
+    then the armatures stay rendered."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    kept = False
+    for o in [o for o in scene.objects if o.type == "MESH" and not o.hide_render]:
+        ev = o.evaluated_get(dg)
+        if len(ev.data.vertices) != len(o.data.vertices):
+            kept = True
+            continue
+        mesh = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=True, depsgraph=dg)
+        world = ev.matrix_world.copy()
+        o.modifiers.clear()
+        o.parent = None
+        o.data = mesh
+        o.matrix_world = world
+    for o in scene.objects if not kept else ():  # a mesh left as it is may still need its rig
+        if o.type == "ARMATURE":
+            o.hide_render = True
+
+
 def _prepare(scene: bpy.types.Scene) -> list[bpy.types.Object]:
     sh = scene.display.shading
     sh.light = "FLAT"
@@ -61,6 +85,7 @@ def render_vertex_maps(scene: bpy.types.Scene, meshes: list[tuple[str, int]], ma
     """
     import cv2
 
+    freeze(scene)
     _prepare(scene)
     for sub in {Path(p).parent for p, _ in maps}:
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
