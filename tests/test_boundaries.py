@@ -61,7 +61,8 @@ def test_each_light_package_alone(module):
 
 PURE_RENDERER = ["rigfit_renderer", "rigfit_renderer.naming", "rigfit_renderer.search_space",
                  "rigfit_renderer.geometry", "rigfit_renderer.errors", "rigfit_renderer.worker",
-                 "rigfit_renderer.broker", "rigfit_renderer.rig_store", "rigfit_renderer.rig_cache"]
+                 "rigfit_renderer.broker", "rigfit_renderer.rig_store", "rigfit_renderer.rig_cache",
+                 "rigfit_renderer.control_rig", "rigfit_renderer.candidates"]
 
 
 def test_renderer_pure_parts_do_not_import_bpy():

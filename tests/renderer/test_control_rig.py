@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 
 from rigfit_renderer import control_rig as cr
-from rigfit_renderer.controls import candidates
+from rigfit_renderer.candidates import candidates
 from rigfit_renderer.naming import BoneTree
 
 FOLLOW = cr.ConstraintFacts("COPY_TRANSFORMS")
