@@ -4,7 +4,7 @@
 1. the upload is streamed to DATA/tmp under max_upload_mb, hashed (sha256 of the uploaded bytes);
 2. the same bytes under the same owner: the existing rig comes back, `created` False (nothing registered);
 3. else the file moves to DATA/rigs/<id>/upload/<filename> and `rigfit register FILE --out DATA/rigs/<id>/reg
-   [--armature ..] [--head-bone ..] [--include ..] [--exclude ..]` runs (at most REGISTER_CONCURRENCY at once,
+   [--armature ..] [--head-bone ..] [--include ..] [--exclude ..] [--tweakers]` runs (at most REGISTER_CONCURRENCY at once,
    `register_timeout_s` each); its one-line error becomes 422 `rig_invalid` with that message, a timeout
    422 `rig_timeout`;
 4. the rig row is added with registration.json as written. On any failure DATA/rigs/<id> is removed, so
@@ -40,6 +40,7 @@ from .uploads import ByteBudget, safe_filename, save_upload
 log = logging.getLogger("rigfit_api")
 RIG_SUFFIXES = (".blend", ".fbx", ".glb", ".gltf", ".vrm", ".zip")
 REGISTER_CONCURRENCY = 2
+_SWITCH = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
 _slots = threading.BoundedSemaphore(REGISTER_CONCURRENCY)
 
 
@@ -61,6 +62,8 @@ def check_options(options: dict[str, str]) -> None:
                 re.compile(options[key])
             except re.error as e:
                 raise Unprocessable(f"form field {key}: not a valid regular expression: {e}") from None
+    if options.get("tweakers") is not None and options["tweakers"].lower() not in _SWITCH:
+        raise Unprocessable("form field tweakers: must be true or false")
     for key, value in options.items():
         if "\x00" in value or "\n" in value:
             raise Unprocessable(f"form field {key}: must be one line of text")
@@ -71,6 +74,8 @@ def _command(upload: Path, reg: Path, options: dict[str, str]) -> list[str]:
     for key in ("armature", "head_bone", "include", "exclude"):
         if options.get(key) is not None:
             cmd.append(f"--{key.replace('_', '-')}={options[key]}")  # `=`: a value may start with "-"
+    if _SWITCH.get((options.get("tweakers") or "").lower()):
+        cmd.append("--tweakers")
     return cmd
 
 

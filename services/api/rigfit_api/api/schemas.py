@@ -42,6 +42,8 @@ class RigCreate(BaseModel):
     head_bone: str | None = None
     include: str | None = Field(None, description="regex of bones to consider even if excluded by default")
     exclude: str | None = Field(None, description="regex of bones never to use as controls")
+    tweakers: str | None = Field(None, description="true: a control rig's tweakers are facial controls too "
+                                                   "(true/false, 1/0, yes/no, on/off; default false)")
 
 
 class RigPublic(BaseModel):

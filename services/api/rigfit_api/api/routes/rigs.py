@@ -1,6 +1,6 @@
 """/rigs: upload (register), list, read, images, delete (docs/contract.md, HTTP).
 
-- POST /rigs (multipart: `file`, optional `armature`, `head_bone`, `include`, `exclude`): 201 with the new
+- POST /rigs (multipart: `file`, optional `armature`, `head_bone`, `include`, `exclude`, `tweakers`): 201 with the new
   rig, or 200 with the existing one when this key uploaded the same bytes before (see rigfit_api.registrar).
   The key is checked before the body is read.
 - GET /rigs?offset&limit (limit <= 100, newest first), GET /rigs/{id}.
@@ -30,7 +30,7 @@ from ..deps import OwnerDep, SettingsDep, StoreDep, Offset
 from ..schemas import ERROR_RESPONSES, RigCreate, RigPublic, RigsPublic, multipart_body
 
 router = APIRouter(prefix="/rigs", tags=["rigs"], responses=ERROR_RESPONSES)
-FORM_FIELDS = ("armature", "head_bone", "include", "exclude")
+FORM_FIELDS = ("armature", "head_bone", "include", "exclude", "tweakers")
 MAX_FIELD_BYTES = 64 * 1024
 
 
