@@ -65,8 +65,17 @@ def test_version():
 def test_register_help_lists_the_flags():
     proc = rigfit("register", "--help")
     assert proc.returncode == 0, ctx(proc)
-    for flag in ("RIG", "--out", "--armature", "--head-bone", "--include", "--exclude", "--debug"):
+    for flag in ("RIG", "--out", "--armature", "--head-bone", "--include", "--exclude", "--tweakers", "--debug"):
         assert flag in proc.stdout, flag
+
+
+@pytest.mark.parametrize("env, on", [({}, False), ({"RIGFIT_TWEAKERS": "yes"}, True), ({"RIGFIT_TWEAKERS": "0"}, False)])
+def test_tweakers_switch_and_its_variable(env, on, monkeypatch):
+    from rigfit_api import cli
+
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    assert cli.build_parser().parse_args(["register", "x.blend", "--out", "o"]).tweakers is on
 
 
 def test_render_help_lists_the_flags():
