@@ -37,13 +37,13 @@ def freeze(scene: bpy.types.Scene) -> None:
     """Bake every rendered mesh at the pose it shows now (its evaluated copy as plain data, at its world
     matrix, no modifiers, no parent) and hide armatures from the render, so that a render no longer evaluates
     the rig: the maps of a control rig render in half the time (docs/control_rigs.md), and the same pixels. A
-    mesh whose modifiers change its vertex count stays as it is (the maps are per vertex of the original), and
-    then the armatures stay rendered."""
+    mesh whose modifiers change its vertex count, or that the viewport does not evaluate (hidden there), stays
+    as it is (the maps are per vertex of the original), and then the armatures stay rendered."""
     dg = bpy.context.evaluated_depsgraph_get()
     kept = False
     for o in [o for o in scene.objects if o.type == "MESH" and not o.hide_render]:
         ev = o.evaluated_get(dg)
-        if len(ev.data.vertices) != len(o.data.vertices):
+        if o.hide_viewport or not o.visible_get() or len(ev.data.vertices) != len(o.data.vertices):
             kept = True
             continue
         mesh = bpy.data.meshes.new_from_object(ev, preserve_all_data_layers=True, depsgraph=dg)
