@@ -65,7 +65,8 @@ def test_version():
 def test_register_help_lists_the_flags():
     proc = rigfit("register", "--help")
     assert proc.returncode == 0, ctx(proc)
-    for flag in ("RIG", "--out", "--armature", "--head-bone", "--include", "--exclude", "--tweakers", "--debug"):
+    for flag in ("RIG", "--out", "--armature", "--head-bone", "--include", "--exclude", "--tweakers",
+                 "--debug"):
         assert flag in proc.stdout, flag
 
 

@@ -4,8 +4,8 @@
 1. the upload is streamed to DATA/tmp under max_upload_mb, hashed (sha256 of the uploaded bytes);
 2. the same bytes under the same owner: the existing rig comes back, `created` False (nothing registered);
 3. else the file moves to DATA/rigs/<id>/upload/<filename> and `rigfit register FILE --out DATA/rigs/<id>/reg
-   [--armature ..] [--head-bone ..] [--include ..] [--exclude ..] [--tweakers]` runs (at most REGISTER_CONCURRENCY at once,
-   `register_timeout_s` each); its one-line error becomes 422 `rig_invalid` with that message, a timeout
+   [--armature ..] [--head-bone ..] [--include ..] [--exclude ..] [--tweakers]` runs (at most
+   REGISTER_CONCURRENCY at once, `register_timeout_s` each); its one-line error becomes 422 `rig_invalid` with that message, a timeout
    422 `rig_timeout`;
 4. the rig row is added with registration.json as written. On any failure DATA/rigs/<id> is removed, so
    nothing is half-created; a concurrent upload of the same bytes that won the race is returned instead.

@@ -52,7 +52,8 @@ _DEF = "deform bone of a control rig (DEF-): its controls move it"
 
 
 def _control_rig_candidates(below: list[str], inc: re.Pattern | None, exc: re.Pattern | None,
-                            facts: dict[str, control_rig.BoneFacts], tweakers: bool) -> tuple[list[str], list[ExcludedBone]]:
+                            facts: dict[str, control_rig.BoneFacts],
+                            tweakers: bool) -> tuple[list[str], list[ExcludedBone]]:
     """A control rig's candidates: the name rules, then control_rig's rules, then the tweakers; the reasons in
     the bone tree's order; --exclude wins over everything, --include over every other rule."""
     reasons: dict[str, str] = {}
