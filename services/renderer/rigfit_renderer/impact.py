@@ -36,7 +36,8 @@ def impact_filename(bone: str, taken: set[str]) -> str:
 def freeze(scene: bpy.types.Scene) -> None:
     """Bake every rendered mesh at the pose it shows now (its evaluated copy as plain data, at its world
     matrix, no modifiers, no parent) and hide armatures from the render, so that a render no longer evaluates
-    the rig: the maps of a control rig render in half the time (docs/control_rigs.md), and the same pixels. A
+    the rig: the maps of a control rig render in half the time (docs/control_rigs.md). A pixel may differ from
+    the live rig's (rocketbox_f01: 1-2 pixels in 11 of its 54 maps), so plain rigs render live. A
     mesh whose modifiers change its vertex count, or that the viewport does not evaluate (hidden there), stays
     as it is (the maps are per vertex of the original), and then the armatures stay rendered."""
     dg = bpy.context.evaluated_depsgraph_get()
@@ -78,14 +79,16 @@ def _prepare(scene: bpy.types.Scene) -> list[bpy.types.Object]:
 
 
 def render_vertex_maps(scene: bpy.types.Scene, meshes: list[tuple[str, int]], maps: list[tuple[str, np.ndarray]],
-                       out_dir: Path) -> None:
+                       out_dir: Path, bake: bool = False) -> None:
     """Write each `out_dir/path` as a (H, W) uint16 grayscale PNG of per-vertex values in [0, 1].
 
-    meshes: (mesh object name, vertex count) in the order the (N,) value arrays concatenate them.
+    meshes: (mesh object name, vertex count) in the order the (N,) value arrays concatenate them. `bake`:
+    `freeze` the scene first.
     """
     import cv2
 
-    freeze(scene)
+    if bake:
+        freeze(scene)
     _prepare(scene)
     for sub in {Path(p).parent for p, _ in maps}:
         (out_dir / sub).mkdir(parents=True, exist_ok=True)

@@ -90,13 +90,14 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         shape_keys = find_shape_keys(rig.meshes)
         settings = prepare_surfaces(rig, head)
         reg = document(rig_path, rig, head, probed, framing, facial, shape_keys, settings)
-        if control_rig.looks_like_control_rig(facts):  # plain rigs: the document exactly as before
+        is_control_rig = control_rig.looks_like_control_rig(facts)
+        if is_control_rig:  # plain rigs: the document exactly as before
             reg.control_rig = {"tweakers": tweakers}
         save_scene(out, reg)
     engine = BlenderEngine()
     engine.load(out)
     export_rig_model(out, reg)
-    render_maps(out, engine, rig, probed, facial)
+    render_maps(out, engine, rig, probed, facial, bake=is_control_rig)
     for w in reg.warnings:
         log.warning("%s", w)
     return reg
@@ -278,13 +279,15 @@ def export_rig_model(out: Path, reg: Registration) -> None:
 
 
 def render_maps(out: Path, engine: BlenderEngine, rig: Loaded, probed: ctl.Probed,
-                facial: list[FacialControl]) -> None:
+                facial: list[FacialControl], bake: bool = False) -> None:
     """neutral.png through the engine, then per control its impact map (own normalised weights) and its
-    influence map (what probing it moved, scaled to 1)."""
+    influence map (what probing it moved, scaled to 1); `bake`: from the meshes baked at neutral
+    (impact.freeze, for control rigs: the rig is not evaluated per render)."""
     write_png(out / "neutral.png", engine.render_pose(Pose()))
     layers = []
     for c in facial:
         layers.append((c.impact_map, own_weight(rig.weights, c.name)))
         move = np.maximum(probed.probes[c.name].location, probed.probes[c.name].rotation)
         layers.append((c.influence_map, move / max(float(move.max()), 1e-12)))
-    render_vertex_maps(bpy.context.scene, [(mw.mesh, mw.weights.shape[0]) for mw in rig.weights], layers, out)
+    render_vertex_maps(bpy.context.scene, [(mw.mesh, mw.weights.shape[0]) for mw in rig.weights], layers, out,
+                       bake=bake)
