@@ -174,6 +174,8 @@ def test_registration_options_are_passed_to_register(env):
     assert rig_dirs(env) == before
     assert_error(upload(env["client"], env["keys"]["bob"], env["blend"], include="(unclosed"), 422,
                  "invalid_request", "include")
+    assert_error(upload(env["client"], env["keys"]["bob"], env["blend"], tweakers="maybe"), 422,
+                 "invalid_request", "tweakers")
     empty = env["data"] / "empty.glb"
     empty.write_bytes(b"")
     assert_error(upload(env["client"], env["keys"]["bob"], empty), 422, "rig_invalid", "empty")
