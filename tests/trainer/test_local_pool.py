@@ -7,6 +7,7 @@ import signal
 import time
 
 import cv2
+import psutil
 import numpy as np
 
 from rigfit_proto.pose import Pose
@@ -31,4 +32,9 @@ def test_local_pool_renders_and_restarts_a_dead_worker(registered, tmp_path):
             assert local.workers[0].pid != victim
             assert len(pool.render(rig, [Pose()])) == 1
         procs = [local.broker, *local.workers]
-    assert all(p.poll() is not None for p in procs)  # everything stopped with the pool
+        pids = {c.pid for c in procs} | {victim}
+    # everything stopped with the pool (a child waiting for its restart has no process: it is not alive either)
+    assert not [c.name for c in procs if c.alive()], [(c.name, c.pid, c.poll(), c.restart_at) for c in procs]
+    left = [p.pid for p in psutil.Process().children(recursive=True) if p.pid in pids and p.is_running()
+            and p.status() != psutil.STATUS_ZOMBIE]
+    assert not left, f"pool processes still running after stop: {left}"
