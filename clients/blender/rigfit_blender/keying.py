@@ -61,11 +61,15 @@ def key_animation(arm, doc: dict, scene, name: str):
         path = f'pose.bones["{_escape(bone)}"]'
         _curves(action, arm, f"{path}.location", locs, times, bone)
         _curves(action, arm, f"{path}.rotation_quaternion", rots, times, bone)
+    per_key: dict = {}  # without layered actions (Blender 4.2-4.3): one action per shape-key datablock
     for key, kb in keys.items():
         owner, neutral = kb.id_data, kb.value
         values = [(min(max(float((f.get("shape_keys") or {}).get(key, neutral)), kb.slider_min), kb.slider_max),)
                   for f in frames]
-        target = action if hasattr(action, "fcurve_ensure_for_datablock") else bpy.data.actions.new(f"{name} keys")
+        if hasattr(action, "fcurve_ensure_for_datablock"):
+            target = action
+        elif (target := per_key.get(owner.name)) is None:
+            target = per_key[owner.name] = bpy.data.actions.new(f"{name} keys")
         _assign(owner, target)
         _curves(target, owner, f'key_blocks["{_escape(kb.name)}"].value', values, times, "Shape Keys")
     scene.frame_set(scene.frame_current)  # show the keyed pose

@@ -35,7 +35,7 @@ def write_rig(arm, folder: str) -> tuple[str, list[str]]:
     coll = bpy.data.collections.new("rigfit rig")
     try:
         for img, rel, _ in copied:
-            img.filepath = rel
+            img.filepath_raw = rel  # not .filepath: that reloads the image (unsaved paint would be lost)
         scene.collection.children.link(coll)
         for obj in [arm, *meshes]:
             coll.objects.link(obj)
@@ -43,7 +43,7 @@ def write_rig(arm, folder: str) -> tuple[str, list[str]]:
         bpy.data.libraries.write(path, {scene}, path_remap="NONE", fake_user=False, compress=False)
     finally:
         for img, _, original in copied:
-            img.filepath = original
+            img.filepath_raw = original
         bpy.data.collections.remove(coll)
         bpy.data.scenes.remove(scene)
     if not copied:

@@ -36,8 +36,8 @@ def impact_filename(bone: str, taken: set[str]) -> str:
 def freeze(scene: bpy.types.Scene) -> None:
     """Bake every rendered mesh at the pose it shows now (its evaluated copy as plain data, at its world
     matrix, no modifiers, no parent) and hide armatures from the render, so that a render no longer evaluates
-    the rig: the maps of a control rig render in half the time (docs/control_rigs.md). A pixel may differ from
-    the live rig's (rocketbox_f01: 1-2 pixels in 11 of its 54 maps), so plain rigs render live. A
+    the rig: what a control rig's maps cost drops (docs/control_rigs.md). A pixel may differ from the live
+    rig's, so plain rigs render live. A
     mesh whose modifiers change its vertex count, or that the viewport does not evaluate (hidden there), stays
     as it is (the maps are per vertex of the original), and then the armatures stay rendered."""
     dg = bpy.context.evaluated_depsgraph_get()

@@ -48,8 +48,11 @@ whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `fram
 frame's, not the head's or the face's: S starts there and its prior pulls toward it. When the first flow
 follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
 moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
-rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Shape-key rows of the space (params.py)
-are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
+rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
+fit's S is a candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
+(imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit
+(a fit is never worse than its start; `self.start_gain` holds the fraction). Shape-key rows of the space
+(params.py) are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
 Why it is built this way, with the measurements behind each choice and what was tried and removed:
