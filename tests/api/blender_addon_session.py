@@ -196,10 +196,16 @@ def fit(in_blend: str, frames: str, frame: str, out_blend: str, report: str) -> 
     background = fit_in_background(frames)
     panel = draw_panel()
     background_error = failed_in_background(frames)
+    runtime = sys.modules[ADDON + ".runtime"]
+    try:
+        runtime.load_png("rigfit broken", b"not a png")
+        broken_png = ""
+    except runtime.ApiError as e:
+        broken_png = str(e)
     bpy.ops.wm.save_as_mainfile(filepath=out_blend)
     bpy.ops.wm.open_mainfile(filepath=out_blend)
     json.dump({"enabled_from_saved_prefs": enabled, "job_id": job_id, "assigned": assigned, "background": background,
-               "preview_size": preview_size, "panel": panel, "background_error": background_error,
+               "preview_size": preview_size, "panel": panel, "background_error": background_error, "broken_png": broken_png,
                "fps": bpy.context.scene.render.fps / bpy.context.scene.render.fps_base,
                "actions": dump_actions(),
                "rigfit_modules": sorted(m for m in sys.modules if m.startswith("rigfit_"))}, open(report, "w"))

@@ -164,6 +164,7 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
     print(f"fit_frames(wait=False) returned in {bg['returned_s']:.2f} s; the job ended {bg['total_s']:.1f} s after")
     failed = got["background_error"]  # a worker thread's failure: the server's one line, shown as an error
     assert failed.startswith("True: ") and "check the API key" in failed and "\n" not in failed, failed
+    assert "could not be loaded" in got["broken_png"] and "/" not in got["broken_png"], got["broken_png"]
     panel = got["panel"]
     assert not panel["problems"], panel["problems"]
     texts = [entry[1] for entry in panel["log"] if entry[0] == "label"]

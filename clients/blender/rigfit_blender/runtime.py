@@ -136,7 +136,8 @@ def drain() -> float:
 
 
 def load_png(name: str, data: bytes):
-    """A PNG's bytes as a packed bpy image named `name` (an older image of that name is replaced)."""
+    """A PNG's bytes as a packed bpy image named `name` (an older image of that name is replaced); ApiError
+    (naming no local path) when Blender cannot read them."""
     old = bpy.data.images.get(name)
     if old is not None:
         bpy.data.images.remove(old)
@@ -144,8 +145,15 @@ def load_png(name: str, data: bytes):
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        img = bpy.data.images.load(path)
-        img.pack()
+        try:
+            img = bpy.data.images.load(path)
+            img.pack()
+        except RuntimeError:  # Blender's message names the temporary file: say what failed instead
+            img = None
+        if img is None or not img.size[0] * img.size[1]:  # a file Blender cannot decode loads as 0 x 0
+            if img is not None:
+                bpy.data.images.remove(img)
+            raise ApiError(f"the image {name!r} from the server could not be loaded", "bad_image")
         img.name = name
     finally:
         os.unlink(path)
