@@ -214,7 +214,8 @@ def test_the_page_runs_a_job_end_to_end(stack, client, browser, downloads, tmp_p
     # past jobs, newest first; the first one reopens with its plot and 3D view
     _by_id(d, "jobs-refresh").click()
     wait_for(d, "document.querySelectorAll('#jobs tr').length === 2", 20, "two past jobs")
-    rows = [r.get_attribute("data-job") for r in d.find_elements("css selector", "#jobs tr")]
+    rows = d.execute_script("return [...document.querySelectorAll('#jobs tr')].map((r) => r.dataset.job)")  # one read:
+    # the list may be redrawn (the cancelled job's end refreshes it) between finding rows and reading them
     assert rows == [second, job_id]
     wait_for(d, f"document.querySelector(\"#jobs tr[data-job='{second}']\").children[1].textContent === 'cancelled'",
              20, "the list to show the cancel")

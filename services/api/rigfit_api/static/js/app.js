@@ -50,6 +50,7 @@ $("key-form").addEventListener("submit", (ev) => {
 });
 $("key-forget").addEventListener("click", () => {
   forgetKey();
+  jobView.stop();
   $("key-state").textContent = "key forgotten";
   delete $("key-state").dataset.ok;
 });

@@ -25,6 +25,12 @@ export class JobView {
     $("scrub").addEventListener("input", () => this.seek(Number($("scrub").value)));
   }
 
+  // Stops following the job shown (the key was forgotten): its events and requests end.
+  stop() {
+    this.abort?.abort();
+    this.abort = null;
+  }
+
   open(job, rig) {
     this.abort?.abort();
     this.abort = new AbortController();
@@ -134,17 +140,21 @@ export class JobView {
   async show3d() {
     const state = $("viewer-state");
     state.textContent = "exporting the glTF...";
+    const job = this.job;  // another job opened while this one loads: drop what arrives for this one
     try {
-      const buffer = await (await call(`/jobs/${this.job.id}/animation?format=glb`)).arrayBuffer();
+      const buffer = await (await call(`/jobs/${job.id}/animation?format=glb`)).arrayBuffer();
+      if (this.job !== job) return;
       this.viewer ??= new Viewer($("viewer"));
       const reg = this.rig?.registration;
       const clips = await this.viewer.load(buffer, reg?.head_bone, reg?.forward_axis);
+      if (this.job !== job) return;
       state.textContent = clips ? `playing the fitted animation (${this.viewer.duration.toFixed(2)} s, looped)`
                                 : "the export has no animation";
       $("play").disabled = !clips;
       $("play").textContent = "Pause";
       if (clips) {
-        const doc = await json(`/jobs/${this.job.id}/animation?format=json`);
+        const doc = await json(`/jobs/${job.id}/animation?format=json`);
+        if (this.job !== job) return;
         this.fps = doc.fps;
         this.scrubber(doc.frames);
       }

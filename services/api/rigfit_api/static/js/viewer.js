@@ -31,7 +31,7 @@ export class Viewer {
   // `forward`: the registration's forward_axis (Blender world axes), so the camera looks at the face.
   async load(buffer, headBone, forward) {
     const gltf = await new GLTFLoader().parseAsync(buffer, "");
-    if (this.model) this.scene.remove(this.model);
+    this.release();
     this.model = gltf.scene;
     this.scene.add(this.model);
     this.model.updateMatrixWorld(true);
@@ -71,9 +71,22 @@ export class Viewer {
     this.controls.update();
   }
 
+  // Takes the model out of the scene and frees its GPU buffers (geometries, materials, textures).
+  release() {
+    if (!this.model) return;
+    this.scene.remove(this.model);
+    this.model.traverse((o) => {
+      o.geometry?.dispose();
+      for (const m of [o.material].flat().filter(Boolean)) {
+        for (const v of Object.values(m)) if (v?.isTexture) v.dispose();
+        m.dispose();
+      }
+    });
+  }
+
   // Removes the model (another job is shown).
   clear() {
-    if (this.model) this.scene.remove(this.model);
+    this.release();
     this.model = null; this.mixer = null; this.playing = false;
     for (const k of ["clips", "duration", "time", "playing", "framed"]) delete this.container.dataset[k];
   }
