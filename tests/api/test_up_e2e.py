@@ -239,13 +239,17 @@ def test_job_completes_with_json_and_fbx(stack, client, rig):
 def test_the_cli_fits_the_same_frames_to_the_same_poses(stack, client, rig, tmp_path):
     """One frame path: `rigfit fit` on the job's registration and frames gives the job's poses (warm starts
     included: frames 1 and 2 start from the frame before)."""
-    job_id = post_job(client, rig, 3)
-    assert events(client, job_id)[-1][1]["state"] == "completed"
-    served = check_animation(client, job_id, 3)
+    from posed_frames import posed_frames  # here: posed_frames imports this module
+
     folder = tmp_path / "frames"
     folder.mkdir()
-    for _, (name, png, _mime) in frames(client, rig, 3):
-        (folder / name).write_bytes(png)
+    paths = [Path(p) for p in posed_frames(stack, rig, folder)]  # neutral, the jaw opened, neutral
+    r = client.post("/jobs", data={"rig_id": rig["id"], "options": json.dumps(OPTIONS)},
+                    files=[("frames", (p.name, p.read_bytes(), "image/png")) for p in paths])
+    assert r.status_code == 202, f"{r.status_code} {r.text}"
+    job_id = r.json()["id"]
+    assert events(client, job_id)[-1][1]["state"] == "completed"
+    served = check_animation(client, job_id, 3)
     out = tmp_path / "cli.json"
     proc = subprocess.run([str(RIGFIT), "fit", str(stack.data / "rigs" / rig["id"] / "reg"), str(folder),
                            "--out", str(out), "--options", json.dumps(OPTIONS), "--workers", "1"],
@@ -254,7 +258,7 @@ def test_the_cli_fits_the_same_frames_to_the_same_poses(stack, client, rig, tmp_
     cli = json.loads(out.read_text())
     f0, f1 = served["frames"][0]["bones"], served["frames"][1]["bones"]
     assert any(not np.allclose(ch[k], f1[b][k], atol=1e-4) for b, ch in f0.items() for k in ch), \
-        "the shifted frame was fitted like the first: the comparison below would prove nothing"
+        "the opened jaw was fitted like the neutral frame: the comparison below would prove nothing"
     for a, b in zip(served["frames"], cli["frames"], strict=True):
         assert a["bones"].keys() == b["bones"].keys() and a["shape_keys"].keys() == b["shape_keys"].keys()
         for bone, ch in a["bones"].items():
