@@ -1,9 +1,10 @@
-"""Method flow never makes a frame worse than its start (`keep_start`, methods/flow.py `_keep_start`).
+"""Method flow's start candidate (`keep_start`, methods/flow.py `_keep_start`), with keep_start 0.15.
 
 Real, the sample rig through LocalPool(workers=2), with the head row: a neutral frame damaged as a deepfake
 damages it (colour gain and offset, blur, a whole-frame shift, noise, JPEG) comes back EXACTLY neutral from a
 neutral start (what the face change explained beyond the frame's similarity is below `keep_start`); the same
-damage on an opened jaw still fits the jaw (its gain is far above the threshold).
+damage on an opened jaw still fits the jaw (its gain is far above the threshold). With the default (0) the
+start is the fit only where it is strictly better.
 """
 
 from __future__ import annotations
@@ -43,14 +44,15 @@ def test_a_damaged_neutral_frame_comes_back_neutral_and_a_damaged_jaw_still_open
     space = ControlSpace(reg, head=head_row(reg, folder))
     gt = jaw_open_gt(reg, space, frac=0.5)
     jaw = space.names.index("jaw")
-    threshold = FlowOptions.parse({}).keep_start
+    threshold = 0.15
+    assert FlowOptions.parse({}).keep_start == 0.0  # off by default (docs/fitting.md)
     with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
         rig = pool.add_rig(folder)
         render = lambda us: pool.render(rig, space.to_poses(us))  # noqa: E731
         neutral, opened = render([space.neutral(), gt])
         fits = {}
         for name, img in (("neutral", neutral), ("jaw", opened)):
-            method = build_method("flow", {}, RegContext.load(folder, reg))
+            method = build_method("flow", {"keep_start": threshold}, RegContext.load(folder, reg))
             fits[name] = (method.fit(_damaged(img), space, render, Budget(renders=40)), method)
     res, method = fits["neutral"]
     print(f"damaged neutral: gain {method.start_gain:.4f} (keep_start {threshold}), similarity {method.similarity}")

@@ -40,7 +40,7 @@ class FlowOptions(MethodOptions):
     head_sim_prior: float = Field(3e-3, ge=0)  # per px^2: the similarity's pull to 0, solved jointly with a head row
     frame_agree: float = Field(0.6, ge=0)  # share of points agreeing on one shift for it to be the frame's (0: off)
     frame_tol: float = Field(0.75, ge=0)  # px: a point agrees with a shift when its flow is this close to it
-    keep_start: float = Field(0.15, ge=0)  # from neutral: a fit explaining less than this share more: the start
+    keep_start: float = Field(0.0, ge=0)  # from neutral: a fit explaining less than this share more: the start
     prealign: float = Field(0.5, ge=0)  # below this share of visible solve points with a usable flow: align first
 
     @property
