@@ -160,7 +160,7 @@ def test_fit_and_import_key_the_servers_animation(stack, client, sent):  # noqa:
     bg = got["background"]
     assert bg["job_id"] != got["job_id"] and bg["progress"]["state"] == "completed", bg
     assert bg["progress"]["frames_done"] == 3 and "completed" in bg["message"], bg
-    assert bg["returned_s"] < 2 < bg["total_s"], bg  # the operator did not wait for the job
+    assert bg["returned_s"] < bg["total_s"] / 4, bg  # the operator returned long before the job ended (no wait)
     print(f"fit_frames(wait=False) returned in {bg['returned_s']:.2f} s; the job ended {bg['total_s']:.1f} s after")
     failed = got["background_error"]  # a worker thread's failure: the server's one line, shown as an error
     assert failed.startswith("True: ") and "check the API key" in failed and "\n" not in failed, failed
