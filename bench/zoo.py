@@ -129,14 +129,14 @@ def main(argv=None) -> int:
                 continue
             argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--random", str(n_random), "--head-motion",
                         "--out", str(out), "--work", str(a.work)]
+            expressions = a.expressions
             if variant == "base" or a.quick:
                 argv_fit += ["--kinds", kinds]
             else:  # a variant: the medium region GTs and the neutral frame, clean and degraded (compared with base)
-                argv_fit += ["--kinds", ",".join(k for k in kinds.split(",") if k != "warped") or kinds,
-                             "--expressions", ",".join(f"{r}-medium" for r, _ in targets.REGIONS)]
-            if a.expressions:
-                argv_fit = [x for i, x in enumerate(argv_fit) if x != "--expressions" and
-                            (i == 0 or argv_fit[i - 1] != "--expressions")] + ["--expressions", a.expressions]
+                argv_fit += ["--kinds", ",".join(k for k in kinds.split(",") if k != "warped") or kinds]
+                expressions = expressions or ",".join(f"{r}-medium" for r, _ in targets.REGIONS)
+            if expressions:
+                argv_fit += ["--expressions", expressions]
             if a.method_options:
                 argv_fit += ["--method-options", a.method_options]
             if a.quick:

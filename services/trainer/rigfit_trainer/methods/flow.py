@@ -309,11 +309,12 @@ class Method:
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
         view = s.warp(start_img[0], self.similarity)
-        start, best = affine_loss(prepare(view), goal), affine_loss(prepare(tracker.best_image), goal)
+        prepared = prepare(view)
+        start, best = affine_loss(prepared, goal), affine_loss(prepare(tracker.best_image), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < float(self.options.keep_start):
             tracker.best_u, tracker.best_image = np.array(u0, copy=True), view
-            tracker.best_loss = pixel_loss(prepare(view), goal)
+            tracker.best_loss = pixel_loss(prepared, goal)
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
