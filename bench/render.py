@@ -2,6 +2,11 @@
 """Render throughput benchmark (not a test): registered rig + fresh random poses -> 256x256 pixels.
 
     .venv/bin/python bench/render.py [--rigs sample,kaiju,godette] [--n 200] [--batch 8] [--out results.jsonl]
+                                     [--renderers auto,workbench]
+
+Each rig is registered once per `--renderers` value (`rigfit register --renderer`: auto takes the offscreen
+draw where it agrees with Workbench; workbench forces Workbench), so both image paths are timed in one run;
+offscreen rows also give the posed frames' mean absolute difference from Workbench's.
 
 Per rig: `rigfit register` into a temp dir (subprocess), then two paths, each after a warm-up:
   in-process  a subprocess of this script (`--_engine`) loads BlenderEngine and times engine.render_pose
@@ -40,10 +45,13 @@ from rigfit_proto.pose import Pose
 REPO = Path(__file__).resolve().parents[1]
 RIGS = {"sample": REPO / "var/sample/sample_rig.blend",
         "kaiju": REPO / "rigs/kaiju/kaiju-base.glb",
-        "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm"}
+        "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm",
+        "rocketbox_f01": REPO / "rigs/rocketbox_f01/Female_Adult_01_facial.fbx",
+        "sumerian_alien": REPO / "rigs/sumerian_alien/alien.gltf",
+        "sumerian_cristine": REPO / "rigs/sumerian_cristine/cristine.gltf"}
 RIGFIT = next((p for p in (Path(sys.executable).with_name("rigfit"), REPO / ".venv/bin/rigfit") if p.exists()),
               Path("rigfit"))
-RESOLUTION, WARMUP, BREAKDOWN_N, TARGET = 256, 3, 50, 50.0
+RESOLUTION, WARMUP, BREAKDOWN_N, TARGET = 256, 3, 50, 150.0
 CHILDREN: list[subprocess.Popen] = []
 now = time.perf_counter
 
@@ -109,9 +117,20 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     wall = now() - t0
     rss = max(rss, proc.memory_info().rss)
     scene, bmp = bpy.context.scene, f"/dev/shm/rigfit-bench-{os.getpid()}.bmp"
+    view = eng._view  # the offscreen path, or None: Workbench
     steps = {"apply": eng.apply, "render": lambda p: bpy.ops.render.render(write_still=False),
              "save_render": lambda p: bpy.data.images["Render Result"].save_render(bmp, scene=scene),
              "bmp_parse": lambda p: rp.read_bmp(Path(bmp).read_bytes())}
+    if view is not None:
+        steps = {"apply": eng.apply, "evaluate": lambda p: bpy.context.evaluated_depsgraph_get(),
+                 "buffers": lambda p: view._batches(bpy.context.evaluated_depsgraph_get()),
+                 "draw_read_encode": lambda p: view.draw()}  # draw() buffers again: subtract "buffers"
+    mads = []
+    if view is not None:  # the offscreen frames against Workbench's, posed
+        for p in poses[WARMUP + n:][:20]:
+            eng.apply(p)
+            a, b = view.draw().astype(np.int16), rp.render_rgb(scene).astype(np.int16)
+            mads.append(float(np.abs(a - b).mean()))
     parts: dict[str, list[float]] = {k: [] for k in steps}
     for p in poses[WARMUP + n:]:  # the steps of render_pose (apply + render_rgb), timed one by one
         for k, step in steps.items():
@@ -123,7 +142,8 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     Path(out).write_text(json.dumps({
         "renders_per_s": n / wall, "p50_ms": pct(times, 50), "p95_ms": pct(times, 95), "rss_mib": rss / 2**20,
         "load_s": load_s, "vertices": sum(len(o.data.vertices) for o in scene.objects if o.type == "MESH"),
-        "bones": len(arm.pose.bones), "neutral": neutral,
+        "bones": len(arm.pose.bones), "neutral": neutral, "engine": reg.render.engine,
+        "posed_mad_vs_workbench": round(float(np.mean(mads)), 3) if mads else None,
         "breakdown_p50_ms": {k: round(pct(v, 50), 2) for k, v in parts.items()}}))
 
 
@@ -244,19 +264,20 @@ def zmq_bench(reg_dir: Path, regj: dict, neutral: dict, n: int, batch: int, seed
 
 
 # -- driver -------------------------------------------------------------------------------------------------
-def bench_rig(name: str, args, tmp: Path) -> list[dict]:
-    reg_dir, log = tmp / name, tmp / f"{name}.log"
+def bench_rig(name: str, args, tmp: Path, renderer: str) -> list[dict]:
+    reg_dir, log = tmp / f"{name}-{renderer}", tmp / f"{name}-{renderer}.log"
     t = now()
-    run_child([RIGFIT, "register", RIGS[name], "--out", reg_dir, "--resolution", RESOLUTION], 300, log)
+    run_child([RIGFIT, "register", RIGS[name], "--out", reg_dir, "--resolution", RESOLUTION,
+               "--renderer", renderer], 300, log)
     register_s = now() - t
     regj = json.loads((reg_dir / "registration.json").read_text())
     seed = args.seed if args.seed is not None else int.from_bytes(os.urandom(4), "little")
-    res = tmp / f"{name}-engine.json"
+    res = tmp / f"{name}-{renderer}-engine.json"
     run_child([sys.executable, __file__, "--_engine", reg_dir, "--n", args.n, "--seed", seed, "--_result", res],
               120 + 2 * args.n, log)
     ip = json.loads(res.read_text())
     zq = zmq_bench(reg_dir, regj, ip.pop("neutral"), args.n, args.batch, seed + 1, log)
-    common = {"rig": name, "n": args.n, "controls": len(regj["facial_controls"]), "vertices": ip["vertices"],
+    common = {"rig": name, "renderer": renderer, "engine": ip.pop("engine"), "n": args.n, "controls": len(regj["facial_controls"]), "vertices": ip["vertices"],
               "bones": ip["bones"], "shape_keys": len(regj["shape_keys"]), "resolution": RESOLUTION,
               "register_s": round(register_s, 2), "seed": seed, "cpus": os.cpu_count(), "host": platform.node(),
               "loadavg_1m": round(os.getloadavg()[0], 2), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
@@ -266,14 +287,19 @@ def bench_rig(name: str, args, tmp: Path) -> list[dict]:
 
 def fmt(row: dict) -> str:
     f = lambda k, spec=".1f": format(row[k], spec) if isinstance(row.get(k), (int, float)) else "-"  # noqa: E731
-    if row["path"] == "in-process":
+    if row["path"] == "in-process" and "draw_read_encode" in row["breakdown_p50_ms"]:
+        b = row["breakdown_p50_ms"]
+        notes = (f"apply {b['apply']:.1f} + evaluate {b['evaluate']:.1f} + buffers {b['buffers']:.1f} + draw, read, "
+                 f"encode {b['draw_read_encode'] - b['buffers']:.1f} ms; load {row['load_s']:.2f} s; "
+                 f"posed MAD vs Workbench {row['posed_mad_vs_workbench']}")
+    elif row["path"] == "in-process":
         b = row["breakdown_p50_ms"]
         notes = (f"apply {b['apply']:.1f} + render {b['render']:.1f} + save_render {b['save_render']:.1f}"
                  f" + BMP {b['bmp_parse']:.1f} ms; load {row['load_s']:.2f} s")
     else:
         notes = (f"batch {row['batch']}; {row['overhead_ms_per_render']:+.1f} ms/render vs in-process p50; "
                  f"{'clean stop' if row['clean_stop'] else 'UNCLEAN STOP'}")
-    return (f"| {row['rig']} | {row['path']} | {f('renders_per_s')} | {f('p50_ms')} | {f('p95_ms')} | "
+    return (f"| {row['rig']} | {row.get('engine', '-')} | {row['path']} | {f('renders_per_s')} | {f('p50_ms')} | {f('p95_ms')} | "
             f"{f('batch_p50_ms')} | {f('batch_p95_ms')} | {f('rss_mib', '.0f')} | {row['controls']} | "
             f"{row['vertices']} | {notes} |")
 
@@ -285,6 +311,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=8, help="poses per REQUEST on the zmq path")
     ap.add_argument("--out", type=Path, help="append one JSON row per rig x path")
     ap.add_argument("--seed", type=int)
+    ap.add_argument("--renderers", default="auto,workbench",
+                    help="rigfit register --renderer values to run, comma-separated (auto: offscreen where it agrees)")
     ap.add_argument("--_engine", help=argparse.SUPPRESS)
     ap.add_argument("--_result", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -303,12 +331,14 @@ def main(argv=None) -> int:
             for name in rigs:
                 print(f"[bench] {name}: register, in-process, zmq (n={args.n}, batch={args.batch}) ...",
                       file=sys.stderr, flush=True)
-                try:
-                    new = bench_rig(name, args, Path(tmp))
-                except Exception as e:  # noqa: BLE001 - report the rig and go on with the others
-                    failed.append(name)
-                    print(f"[bench] {name} FAILED: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
-                    continue
+                new = []
+                for renderer in [r.strip() for r in args.renderers.split(",") if r.strip()]:
+                    try:
+                        new += bench_rig(name, args, Path(tmp), renderer)
+                    except Exception as e:  # noqa: BLE001 - report the rig and go on with the others
+                        failed.append(f"{name} ({renderer})")
+                        print(f"[bench] {name} ({renderer}) FAILED: {type(e).__name__}: {e}", file=sys.stderr,
+                              flush=True)
                 rows += new
                 if args.out:
                     with open(args.out, "a", encoding="utf-8") as f:
@@ -319,15 +349,15 @@ def main(argv=None) -> int:
     print(f"\nrender benchmark: {RESOLUTION}x{RESOLUTION}, n={args.n} fresh random poses per rig and path, "
           f"{os.cpu_count()} CPUs, {platform.node()}, load average now {os.getloadavg()[0]:.2f} "
           f"(other processes inflate the times)\n")
-    print("| rig | path | renders/s | p50 ms/render | p95 ms/render | p50 ms/batch | p95 ms/batch | RSS MiB | "
+    print("| rig | engine | path | renders/s | p50 ms/render | p95 ms/render | p50 ms/batch | p95 ms/batch | RSS MiB | "
           "controls | vertices | notes |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for r in rows:
         print(fmt(r))
     print()
     for r in rows:
         if r["rig"] == "sample":
-            print(f"target >= {TARGET:.0f} renders/s per worker on the sample rig, {r['path']}: "
+            print(f"target >= {TARGET:.0f} renders/s per worker on the sample rig, {r['engine']} {r['path']}: "
                   f"{r['renders_per_s']:.1f}/s -> {'MET' if r['renders_per_s'] >= TARGET else 'NOT MET'}")
     if failed:
         print(f"FAILED rigs: {', '.join(failed)}")

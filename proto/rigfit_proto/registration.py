@@ -99,8 +99,20 @@ class SkinPattern(_Open):
     seed: int
 
 
+WORKBENCH = "BLENDER_WORKBENCH"  # Blender's Workbench render engine: the reference image path
+OFFSCREEN = "RIGFIT_OFFSCREEN"  # the GPU module's offscreen draw of the same shading (renderer offscreen.py)
+
+
+class ImageCheck(_Open):
+    """How far the offscreen path's neutral frame is from Workbench's (8-bit levels, per channel)."""
+
+    mad: float  # mean absolute difference over every pixel and channel
+    max: int
+    share_over_16: float  # share of pixels with some channel more than 16 levels off
+
+
 class RenderSettings(_Open):
-    engine: str = "BLENDER_WORKBENCH"
+    engine: str = WORKBENCH  # WORKBENCH or OFFSCREEN: the image path of neutral.png, `rigfit render`, the fitter
     light: str
     color_type: str
     aa: str = "OFF"
@@ -109,6 +121,7 @@ class RenderSettings(_Open):
     cavity: bool = False
     specular: bool = True
     skin_pattern: SkinPattern | None = None  # untextured rigs: the pattern baked into scene.blend
+    offscreen_check: ImageCheck | None = None  # set when registration compared the two paths
 
 
 class ImpactNode(_Open):

@@ -65,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resolution", type=int, default=256, help="square render size in pixels (default 256)")
     r.add_argument("--tweakers", action="store_true",
                    help="a control rig's tweakers (e.g. Rigify's Face (Secondary) bones) are controls too")
+    r.add_argument("--renderer", choices=("auto", "workbench"), default="auto",
+                   help="image path: auto (the offscreen draw where it agrees with Workbench) or workbench")
 
     d = add("render", "render one pose through the same image path as neutral.png")
     d.add_argument("rig", metavar="RIG_OR_REG")
@@ -159,7 +161,7 @@ def _run(args: argparse.Namespace) -> int:
             raise RigfitError("--resolution must be between 16 and 4096")
         summary = commands.register(args.rig, args.out, armature=args.armature, head_bone=args.head_bone,
                                     include=args.include, exclude=args.exclude, resolution=args.resolution,
-                                    tweakers=args.tweakers, verbose=args.verbose)
+                                    tweakers=args.tweakers, renderer=args.renderer, verbose=args.verbose)
         print(json.dumps(summary, indent=2))
         for w in summary["warnings"]:
             print(f"rigfit: warning: {w}", file=sys.stderr)

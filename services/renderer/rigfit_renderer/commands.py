@@ -50,7 +50,7 @@ def is_registration(path: Path) -> bool:
 
 
 def register(rig: str, out: str, *, armature=None, head_bone=None, include=None, exclude=None,
-             resolution: int = 256, tweakers: bool = False, verbose: bool = False) -> dict:
+             resolution: int = 256, tweakers: bool = False, renderer: str = "auto", verbose: bool = False) -> dict:
     """Register `rig` into `out`; returns a summary dict (also printed by the CLI)."""
     out_dir = Path(out)
     # a folder holding only the blender.log of an earlier failed run counts as empty (so a retry works)
@@ -61,7 +61,7 @@ def register(rig: str, out: str, *, armature=None, head_bone=None, include=None,
         from .registration import register_rig  # imports bpy
 
         reg = register_rig(rig, out_dir, armature=armature, head_bone=head_bone, include=include,
-                           exclude=exclude, resolution=resolution, tweakers=tweakers)
+                           exclude=exclude, resolution=resolution, tweakers=tweakers, renderer=renderer)
     return {
         "registration": str(out_dir / FILENAME),
         "armature": reg.rig.armature,
@@ -70,6 +70,7 @@ def register(rig: str, out: str, *, armature=None, head_bone=None, include=None,
         "facial_controls": [c.name for c in reg.facial_controls],
         "excluded_bones": {e.name: e.reason for e in reg.excluded_bones},
         "shape_keys": len(reg.shape_keys),
+        "render_engine": reg.render.engine,
         "warnings": reg.warnings,
     }
 

@@ -4,11 +4,13 @@ A registration folder holds `scene.blend` (the rig as imported, animation detach
 settings applied) and `registration.json`. `BlenderEngine.load` opens the scene with scripts off;
 `render` sets absolute pose channels (docs/contract.md pose format), renders, and returns (H, W, 3) uint8
 RGB arrays. Bones and shape keys a pose leaves out keep their neutral values. No result cache: every
-pose is rendered.
+pose is rendered. The image path is the registration's `render.engine`: Workbench, or the offscreen draw
+(offscreen.py), which falls back to Workbench with a logged warning where the GPU module cannot draw.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 
@@ -17,11 +19,14 @@ import mathutils
 import numpy as np
 
 from rigfit_proto.pose import Pose
-from rigfit_proto.registration import Registration
+from rigfit_proto.registration import OFFSCREEN, ImageCheck, Registration
 
 from . import render as render_path
 from .errors import RenderError
 from .importer import disable_scripts
+from .offscreen import OffscreenUnavailable, OffscreenView
+
+log = logging.getLogger("rigfit.renderer")
 
 SCENE_FILE = "scene.blend"
 
@@ -37,6 +42,7 @@ class BlenderEngine:
         self._touched: set[str] = set()
         self._touched_keys: set[str] = set()
         self._rig_id: str | None = None
+        self._view: OffscreenView | None = None
 
     # -- rigs -------------------------------------------------------------------------------
     def current(self) -> str | None:
@@ -75,7 +81,38 @@ class BlenderEngine:
                 self._keys[f"{sk.mesh}/{sk.name}"] = (kb, kb.value)
         self._touched, self._touched_keys = set(), set()
         self.registration, self.folder, self._rig_id = reg, folder, None
+        self._view = None
+        if reg.render.engine == OFFSCREEN:
+            try:
+                self._view = self._offscreen()
+            except OffscreenUnavailable as e:
+                log.warning("offscreen drawing unavailable (%s): rendering with Workbench", e)
         return reg
+
+    def _offscreen(self) -> OffscreenView:
+        """An offscreen view of the loaded scene (the GPU module works after one Workbench render)."""
+        self.apply(Pose())
+        render_path.render_rgb(bpy.context.scene)
+        return OffscreenView(bpy.context.scene, self.registration.render)
+
+    def compare_offscreen(self) -> tuple[ImageCheck, np.ndarray, np.ndarray] | None:
+        """Both paths' neutral frames and how far apart they are, leaving the offscreen path on; None (and
+        Workbench on) where it cannot draw. For registration, which decides the path."""
+        try:
+            view = self._offscreen()
+            reference = render_path.render_rgb(bpy.context.scene)
+            drawn = view.draw()
+        except OffscreenUnavailable as e:
+            log.warning("offscreen drawing unavailable (%s): rendering with Workbench", e)
+            return None
+        diff = np.abs(drawn.astype(np.int16) - reference.astype(np.int16))
+        self._view = view
+        return (ImageCheck(mad=round(float(diff.mean()), 4), max=int(diff.max()),
+                           share_over_16=round(float((diff.max(axis=2) > 16).mean()), 6)), reference, drawn)
+
+    def use_workbench(self) -> None:
+        """Render with Workbench from now on (until the next load)."""
+        self._view = None
 
     # -- poses ------------------------------------------------------------------------------
     def _check(self, pose: Pose) -> None:
@@ -119,6 +156,8 @@ class BlenderEngine:
         if self.registration is None:
             raise RenderError("rig_not_found", "no rig loaded")
         self.apply(pose)
+        if self._view is not None:
+            return self._view.draw()
         return render_path.render_rgb(bpy.context.scene)
 
     def render(self, folder: Path, rig_id: str, poses: list[Pose], tick=None) -> list[np.ndarray]:

@@ -28,7 +28,7 @@ from rigfit_proto.registration import (
 )
 
 from . import controls as ctl
-from . import control_rig, geometry, naming, skin_pattern, structure, textures
+from . import control_rig, geometry, image_path, naming, skin_pattern, structure, textures
 from .engine import SCENE_FILE, BlenderEngine
 from .errors import RegistrationError
 from .images import write_png
@@ -71,9 +71,10 @@ class Framing:
 
 def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | None = None,
                  head_bone: str | None = None, include: str | None = None, exclude: str | None = None,
-                 resolution: int = 256, tweakers: bool = False) -> Registration:
+                 resolution: int = 256, tweakers: bool = False, renderer: str = "auto") -> Registration:
     """Register a rig into `out_dir` (created). `tweakers`: a control rig's tweakers are controls too
-    (control_rig.py). Raises RigImportError / RegistrationError on bad input."""
+    (control_rig.py); `renderer`: image_path.RENDERERS. Raises RigImportError / RegistrationError on bad
+    input."""
     out = Path(out_dir)
     inc, exc = _compile(include, "--include"), _compile(exclude, "--exclude")
     with tempfile.TemporaryDirectory(prefix="rigfit-import-") as tmp:
@@ -96,6 +97,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         save_scene(out, reg)
     engine = BlenderEngine()
     engine.load(out)
+    image_path.choose(engine, reg, renderer)
     export_rig_model(out, reg)
     render_maps(out, engine, rig, probed, facial, bake=is_control_rig)
     for w in reg.warnings:
