@@ -106,7 +106,7 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
         eng.render_pose(p)
     proc, times = psutil.Process(), []
     rss = proc.memory_info().rss
-    t0 = now()
+    t0, cpu0 = now(), time.process_time()
     for i, p in enumerate(poses[WARMUP:WARMUP + n]):
         t = now()
         img = eng.render_pose(p)
@@ -114,7 +114,7 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
         assert img.shape == (RESOLUTION, RESOLUTION, 3) and img.dtype == np.uint8, img.shape
         if i % 10 == 0:
             rss = max(rss, proc.memory_info().rss)
-    wall = now() - t0
+    wall, cpu = now() - t0, time.process_time() - cpu0
     rss = max(rss, proc.memory_info().rss)
     scene, bmp = bpy.context.scene, f"/dev/shm/rigfit-bench-{os.getpid()}.bmp"
     view = eng._view  # the offscreen path, or None: Workbench
@@ -140,7 +140,7 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     for f in (bmp, rp._scratch("bmp")):
         Path(f).unlink(missing_ok=True)
     Path(out).write_text(json.dumps({
-        "renders_per_s": n / wall, "p50_ms": pct(times, 50), "p95_ms": pct(times, 95), "rss_mib": rss / 2**20,
+        "renders_per_s": n / wall, "cpu_ms_per_render": 1000 * cpu / n, "p50_ms": pct(times, 50), "p95_ms": pct(times, 95), "rss_mib": rss / 2**20,
         "load_s": load_s, "vertices": sum(len(o.data.vertices) for o in scene.objects if o.type == "MESH"),
         "bones": len(arm.pose.bones), "neutral": neutral, "engine": reg.render.engine,
         "posed_mad_vs_workbench": round(float(np.mean(mads)), 3) if mads else None,
@@ -290,12 +290,14 @@ def fmt(row: dict) -> str:
     if row["path"] == "in-process" and "draw_read_encode" in row["breakdown_p50_ms"]:
         b = row["breakdown_p50_ms"]
         notes = (f"apply {b['apply']:.1f} + evaluate {b['evaluate']:.1f} + buffers {b['buffers']:.1f} + draw, read, "
-                 f"encode {b['draw_read_encode'] - b['buffers']:.1f} ms; load {row['load_s']:.2f} s; "
+                 f"encode {b['draw_read_encode'] - b['buffers']:.1f} ms; CPU {row['cpu_ms_per_render']:.1f} ms/render "
+                 f"(all threads); load {row['load_s']:.2f} s; "
                  f"posed MAD vs Workbench {row['posed_mad_vs_workbench']}")
     elif row["path"] == "in-process":
         b = row["breakdown_p50_ms"]
         notes = (f"apply {b['apply']:.1f} + render {b['render']:.1f} + save_render {b['save_render']:.1f}"
-                 f" + BMP {b['bmp_parse']:.1f} ms; load {row['load_s']:.2f} s")
+                 f" + BMP {b['bmp_parse']:.1f} ms; CPU {row['cpu_ms_per_render']:.1f} ms/render (all threads); "
+                 f"load {row['load_s']:.2f} s")
     else:
         notes = (f"batch {row['batch']}; {row['overhead_ms_per_render']:+.1f} ms/render vs in-process p50; "
                  f"{'clean stop' if row['clean_stop'] else 'UNCLEAN STOP'}")

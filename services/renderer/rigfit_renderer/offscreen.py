@@ -30,6 +30,7 @@ class OffscreenUnavailable(RuntimeError):
 
 SUPPORTED_COLOR = {"MATERIAL", "TEXTURE", "VERTEX", "SINGLE"}
 SUPPORTED_LIGHT = {"STUDIO", "FLAT"}
+FRAME_MARGIN = 0.25  # of the frame's width: triangles with no corner this near the frame are not drawn
 LUT_SIZE = 1 << 16  # linear -> display levels: fine enough that every 8-bit level is reached as Blender does
 
 
@@ -49,7 +50,8 @@ class _Mesh:
     """One render-visible mesh object: a vertex buffer of its corners, refilled with positions and normals."""
 
     obj: str
-    loop_vert: np.ndarray  # (L,) int: vertex of each corner
+    loops: np.ndarray  # (L,) int: the mesh's corners drawn (those of triangles near the frame)
+    loop_vert: np.ndarray  # (L,) int: vertex of each drawn corner
     static: object  # gpu.types.GPUVertBuf of col, uv (filled once); pos, nor get a new buffer per draw
     parts: list[_Part]
 
@@ -60,6 +62,15 @@ def _format(*attrs: tuple[str, int]) -> gpu.types.GPUVertFormat:
     for name, size in attrs:
         fmt.attr_add(id=name, comp_type="F32", len=size, fetch_mode="FLOAT")
     return fmt
+
+
+def _near_frame(co: np.ndarray, world: np.ndarray, to_clip: np.ndarray) -> np.ndarray:
+    """(N,) bool: vertices (object space) within the frame widened by FRAME_MARGIN on every side."""
+    clip = (np.c_[co, np.ones(len(co))] @ (to_clip @ world).T)
+    w = np.maximum(np.abs(clip[:, 3]), 1e-12)
+    ndc = clip[:, :3] / w[:, None]
+    bound = 1.0 + 2.0 * FRAME_MARGIN
+    return (np.abs(ndc[:, 0]) <= bound) & (np.abs(ndc[:, 1]) <= bound) & (clip[:, 3] > 0)
 
 
 def _render_visible(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> bool:
@@ -128,42 +139,62 @@ class OffscreenView:
 
     # -- setup ------------------------------------------------------------------------------
     def _collect(self) -> list[_Mesh]:
+        """The render-visible meshes with triangles near the frame; the others leave the viewport depsgraph
+        (hide_viewport: never evaluated for a draw; Workbench renders follow hide_render, untouched)."""
         depsgraph = bpy.context.evaluated_depsgraph_get()
         view_layer = bpy.context.view_layer
+        cam = self.scene.camera
+        to_clip = np.array(cam.calc_matrix_camera(depsgraph, x=self.width, y=self.height)
+                           @ cam.matrix_world.inverted(), np.float64)
         meshes: list[_Mesh] = []
         for obj in self.scene.objects:
             if _render_visible(obj, view_layer):
-                mesh = self._mesh(obj, obj.evaluated_get(depsgraph).data)
+                mesh = self._mesh(obj, obj.evaluated_get(depsgraph), to_clip)
                 if mesh is not None:
                     meshes.append(mesh)
+                else:
+                    obj.hide_viewport = True
         if not meshes:
-            raise OffscreenUnavailable("no render-visible mesh")
+            raise OffscreenUnavailable("no render-visible mesh in the frame")
         return meshes
 
-    def _mesh(self, obj: bpy.types.Object, mesh: bpy.types.Mesh) -> _Mesh | None:
-        tris, nl = len(mesh.loop_triangles), len(mesh.loops)
+    def _mesh(self, obj: bpy.types.Object, evaluated: bpy.types.Object, to_clip: np.ndarray) -> _Mesh | None:
+        mesh = evaluated.data
+        tris, nl, nv = len(mesh.loop_triangles), len(mesh.loops), len(mesh.vertices)
         if tris == 0:
             return None
-        loops = np.empty(tris * 3, np.int32)
-        mesh.loop_triangles.foreach_get("loops", loops)
+        tri_loops = np.empty(tris * 3, np.int32)
+        mesh.loop_triangles.foreach_get("loops", tri_loops)
         mat_index = np.empty(tris, np.int32)
         mesh.loop_triangles.foreach_get("material_index", mat_index)
-        loop_vert = np.empty(nl, np.int32)
-        mesh.loops.foreach_get("vertex_index", loop_vert)
+        all_loop_vert = np.empty(nl, np.int32)
+        mesh.loops.foreach_get("vertex_index", all_loop_vert)
+        co = np.empty(nv * 3, np.float32)
+        mesh.vertices.foreach_get("co", co)
+        near = _near_frame(co.reshape(nv, 3), np.array(evaluated.matrix_world, np.float64), to_clip)
+        keep = near[all_loop_vert[tri_loops]].reshape(-1, 3).any(axis=1)
+        if not keep.any():
+            return None
+        tri_loops, mat_index = tri_loops.reshape(-1, 3)[keep], mat_index[keep]
+        loops = np.unique(tri_loops)  # drawn corners, sorted: a triangle's corner -> its index in `loops`
+        tri_loops = np.searchsorted(loops, tri_loops).astype(np.int32)
         uv = np.zeros((nl, 2), np.float32)
         if mesh.uv_layers.active is not None:
             mesh.uv_layers.active.uv.foreach_get("vector", uv.reshape(-1))
-        colour = np.ones((nl, 3), np.float32)
+        uv = uv[loops]
+        colour = np.ones((len(loops), 3), np.float32)
         pattern = self.render.skin_pattern.attribute if self.render.skin_pattern else None
         attr = _corner_colours(mesh, pattern) if self.render.color_type == "VERTEX" else None
+        attr = attr[loops] if attr is not None else None
         surfaces = []
         slots = obj.material_slots
         for slot in np.unique(mat_index):
             mat = slots[slot].material if slot < len(slots) else None
-            corners = loops.reshape(-1, 3)[mat_index == slot]
+            corners = tri_loops[mat_index == slot]
             texture, base = self._colour_source(mat)
             colour[corners.ravel()] = base if attr is None else attr[corners.ravel()]
             surfaces.append((corners, texture, mat))
+        nl = len(loops)
         static = gpu.types.GPUVertBuf(_format(("col", 3), ("uv", 2)), nl)
         static.attr_fill("col", colour)
         static.attr_fill("uv", uv)
@@ -172,7 +203,7 @@ class OffscreenView:
             ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=corners.astype(np.int32))
             parts.append(_Part(ibo=ibo, texture=texture,
                                **_surface(mat if self.render.color_type in ("MATERIAL", "TEXTURE") else None)))
-        return _Mesh(obj=obj.name, loop_vert=loop_vert, static=static, parts=parts)
+        return _Mesh(obj=obj.name, loops=loops, loop_vert=all_loop_vert[loops], static=static, parts=parts)
 
     def _colour_source(self, mat) -> tuple[object, np.ndarray]:
         """(texture or None, linear base colour) of a material under the registered colour type."""
@@ -212,17 +243,18 @@ class OffscreenView:
         for m in self.meshes:
             obj = self.scene.objects[m.obj].evaluated_get(depsgraph)
             mesh = obj.data
-            nv, nl = len(mesh.vertices), len(m.loop_vert)
+            nv, nl = len(mesh.vertices), len(mesh.loops)
             co = np.empty(nv * 3, np.float32)
             mesh.vertices.foreach_get("co", co)
             nor = np.empty(nl * 3, np.float32)
             mesh.corner_normals.foreach_get("vector", nor)
+            nor, nl = nor.reshape(nl, 3)[m.loops], len(m.loops)
             world = obj.matrix_world
             rot = np.array(world.to_3x3(), np.float32)
             normal_rot = np.array(world.to_3x3().inverted_safe().transposed(), np.float32)
             dynamic = gpu.types.GPUVertBuf(self._dynamic_format, nl)
             dynamic.attr_fill("pos", co.reshape(nv, 3)[m.loop_vert] @ rot.T + np.array(world.translation, np.float32))
-            dynamic.attr_fill("nor", nor.reshape(nl, 3) @ normal_rot.T)
+            dynamic.attr_fill("nor", nor @ normal_rot.T)
             for part in m.parts:
                 batch = gpu.types.GPUBatch(type="TRIS", buf=dynamic, elem=part.ibo)
                 batch.vertbuf_add(m.static)
