@@ -32,7 +32,8 @@ cam.matrix_world = mathutils.Matrix(cam_d["matrix_world"])
 sc.render.resolution_x, sc.render.resolution_y = cam_d["resolution"]
 sc.render.resolution_percentage = 100
 r = reg["render"]
-sc.render.engine = r["engine"]
+# RIGFIT_OFFSCREEN draws Workbench's shading itself: Workbench reproduces it (within render.offscreen_check)
+sc.render.engine = "BLENDER_WORKBENCH" if r["engine"] == "RIGFIT_OFFSCREEN" else r["engine"]
 sc.display.shading.light = r["light"]
 sc.display.shading.color_type = r["color_type"]
 sc.display.render_aa = r["aa"]

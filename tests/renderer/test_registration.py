@@ -43,7 +43,7 @@ def test_sample_rig(registered):
     assert any(hi > 0 for _, hi in eye.search_space.rotation_euler_deg)
     jaw = ctl["jaw"].search_space
     assert all(lo < 0 < hi for lo, hi in jaw.rotation_euler_deg)
-    assert reg.render.engine == "BLENDER_WORKBENCH" and reg.camera.resolution == (256, 256)
+    assert reg.render.engine == "RIGFIT_OFFSCREEN" and reg.camera.resolution == (256, 256)
     neutral = cv2.imread(str(folder / "neutral.png"), cv2.IMREAD_UNCHANGED)
     assert neutral.shape == (256, 256, 3) and neutral.std() > 10  # a face, not a blank frame
     impact = cv2.imread(str(folder / ctl["brow_inner.L"].impact_map), cv2.IMREAD_UNCHANGED)
