@@ -95,6 +95,9 @@ def _run(cmd: list, timeout: float) -> str:
     return proc.stdout
 
 
+REGISTER_ARGS: list[str] = []  # extra `rigfit register` arguments for every rig (bench/zoo.py --renderer)
+
+
 def register(name: str, root: Path) -> Path:
     """Registration folder of a known rig under root/reg/<name> (registered once; again if the rig is newer)."""
     rig = RIGS[name]
@@ -103,7 +106,7 @@ def register(name: str, root: Path) -> Path:
     out = root / "reg" / name
     reg = out / "registration.json"
     if not reg.is_file() or reg.stat().st_mtime < rig.stat().st_mtime:
-        _run([BIN / "rigfit", "register", rig, "--out", out], timeout=600)
+        _run([BIN / "rigfit", "register", rig, "--out", out, *REGISTER_ARGS], timeout=600)
     return out
 
 

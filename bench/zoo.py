@@ -104,8 +104,12 @@ def main(argv=None) -> int:
     ap.add_argument("--method-options", default=None, help="JSON options for the method (bench/fit.py)")
     ap.add_argument("--expressions", default=None, help="comma list: fit only these GTs (e.g. neutral)")
     ap.add_argument("--work", type=Path, default=REPO / "var/zoo")
+    ap.add_argument("--renderer", choices=("auto", "workbench"), default=None,
+                    help="rigfit register --renderer for every rig (give each its own --work: registrations are cached)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
+    if a.renderer:
+        targets.REGISTER_ARGS[:] = ["--renderer", a.renderer]
     rigs = (a.rigs or ("sample" if a.quick else ",".join(BASE_RIGS))).split(",")
     variants = (a.variants or ("base,units:0.1" if a.quick else ",".join(VARIANTS))).split(",")
     kinds = a.kinds or ("clean" if a.quick else "clean,degraded,warped")

@@ -30,6 +30,7 @@ class OffscreenUnavailable(RuntimeError):
 
 SUPPORTED_COLOR = {"MATERIAL", "TEXTURE", "VERTEX", "SINGLE"}
 SUPPORTED_LIGHT = {"STUDIO", "FLAT"}
+HIDEABLE = {"MESH", "CURVE", "SURFACE", "FONT", "META", "CURVES", "POINTCLOUD", "VOLUME", "GREASEPENCIL"}
 FRAME_MARGIN = 0.25  # of the frame's width: triangles with no corner this near the frame are not drawn
 LUT_SIZE = 1 << 16  # linear -> display levels: fine enough that every 8-bit level is reached as Blender does
 
@@ -139,10 +140,17 @@ class OffscreenView:
 
     # -- setup ------------------------------------------------------------------------------
     def _collect(self) -> list[_Mesh]:
-        """The render-visible meshes with triangles near the frame; the others leave the viewport depsgraph
-        (hide_viewport: never evaluated for a draw; Workbench renders follow hide_render, untouched)."""
-        depsgraph = bpy.context.evaluated_depsgraph_get()
+        """The render-visible meshes with triangles near the frame. The viewport depsgraph the draw evaluates
+        is made to hold just those: render-visible meshes hidden in the viewport are shown, the other
+        geometry and the meshes with nothing near the frame are hidden (hide_viewport; a hidden object that
+        others depend on is still evaluated, and Workbench renders follow hide_render, untouched)."""
         view_layer = bpy.context.view_layer
+        for obj in self.scene.objects:
+            if obj.type in HIDEABLE:
+                obj.hide_viewport = not _render_visible(obj, view_layer)
+                if not obj.hide_viewport and obj.hide_get(view_layer=view_layer):
+                    obj.hide_set(False, view_layer=view_layer)
+        depsgraph = bpy.context.evaluated_depsgraph_get()
         cam = self.scene.camera
         to_clip = np.array(cam.calc_matrix_camera(depsgraph, x=self.width, y=self.height)
                            @ cam.matrix_world.inverted(), np.float64)
