@@ -4,7 +4,8 @@
     .venv/bin/python bench/zoo.py [--quick] [--rigs sample,kaiju,...] [--variants base,units:0.01,...]
         [--kinds clean,degraded,warped] [--random N] [--work var/zoo] [--out var/zoo/fit.jsonl]
 
-Rigs: the sample rig and every rig of rigs/ (README there). Variants (rigfit_renderer.variants, made once under
+Rigs: the sample rig, every rig of rigs/ (README there) and `rigify`, a Rigify control rig with its face generated
+from Blender's human metarig (tests/fixtures/make_rigify_rig.py, made once under WORK/rigs). Variants (rigfit_renderer.variants, made once under
 WORK/rigs): `base` (the file as it is) and each variant of VARIANTS that applies to the rig (`no_textures` only
 where it has image textures, `jaw_children` only where a bone is named like a jaw). Per rig x variant: the
 registration, ground truths and targets of bench/targets.py (base: every set but uniform random poses, which
@@ -38,21 +39,39 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
              "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm",
              "rocketbox_f01": REPO / "rigs/rocketbox_f01/Female_Adult_01_facial.fbx",
              "sumerian_alien": REPO / "rigs/sumerian_alien/alien.gltf",
-             "sumerian_cristine": REPO / "rigs/sumerian_cristine/cristine.gltf"}
+             "sumerian_cristine": REPO / "rigs/sumerian_cristine/cristine.gltf",
+             "rigify": None}  # generated (base_file): tests/fixtures/make_rigify_rig.py under WORK/rigs
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
             "jaw_children", "no_head_name", "no_textures", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
+GENERATED = {"rigify": REPO / "tests/fixtures/make_rigify_rig.py"}  # rigs the zoo makes from Blender's metarigs
 NO_JAW = {"kaiju"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the head
+
+
+def base_file(rig: str, work: Path) -> Path:
+    """The base rig file: BASE_RIGS, or for a generated rig its file made once under WORK/rigs."""
+    if rig not in GENERATED:
+        return BASE_RIGS[rig]
+    out = work / "rigs" / f"{rig}.blend"
+    if not out.is_file():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.run([sys.executable, str(GENERATED[rig]), "--out", str(out)], capture_output=True,
+                              text=True, timeout=600)
+        if proc.returncode != 0 or not out.is_file():
+            lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
+            raise RuntimeError(f"{rig} could not be generated: {lines[-1] if lines else proc.returncode}")
+    return out
 
 
 def variant_file(rig: str, variant: str, work: Path) -> Path:
     """The rig file of `variant` (made once, under WORK/rigs)."""
     if variant == "base":
-        return BASE_RIGS[rig]
+        return base_file(rig, work)
     suffix = {"fbx": ".fbx", "gltf": ".glb"}.get(variant, ".blend")
     out = work / "rigs" / f"{rig}-{variant.replace(':', '_')}{suffix}"
     if not out.is_file():
-        proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.variants", str(BASE_RIGS[rig]), variant, str(out)],
+        proc = subprocess.run([sys.executable, "-m", "rigfit_renderer.variants", str(base_file(rig, work)), variant,
+                               str(out)],
                               capture_output=True, text=True, timeout=600)
         if proc.returncode != 0 or not out.is_file():
             lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
@@ -66,7 +85,9 @@ def applies(rig: str, variant: str) -> bool:
 
 def default_method(reg_dir: Path) -> str:
     reg = json.loads((reg_dir / "registration.json").read_text())
-    return "flow" if (reg.get("rig_model") or {}).get("exact") else "approximator"
+    from rigfit_proto.job import resolve_method
+
+    return resolve_method(None, reg)
 
 
 def summary(rows: list[dict], errors: dict[str, str]) -> str:

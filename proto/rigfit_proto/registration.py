@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer
 
 FORMAT = "rigfit.registration/1"
 FILENAME = "registration.json"
@@ -127,6 +127,41 @@ class RigModelCheck(_Open):
     max_error: float  # metres, max over checked poses and vertices of |blender - model|
     tolerance: float | None = None
     reason: str | None = None
+    # a control rig whose LBS model is not exact: the channel model (rigfit_proto.channel_model, kind
+    # "linear" or "quadratic") fitted from Blender's mesh, and its error on held-out random poses. Absent
+    # (never written as null): the LBS model is the rig model.
+    kind: Literal["lbs", "linear", "quadratic"] | None = None
+    heldout_error: "HeldOutError | None" = None
+
+    @model_serializer(mode="wrap")
+    def _omit_absent(self, handler):
+        out = handler(self)
+        for name in ("kind", "heldout_error"):
+            if out.get(name) is None:
+                out.pop(name, None)
+        return out
+
+    @property
+    def fit_model(self) -> str | None:
+        """What a model-based fitter may use: "lbs" (exact rig_model.npz), "linear"/"quadratic"
+        (channel_model.npz), or None (render-only methods)."""
+        if self.exact:
+            return "lbs"
+        return self.kind if self.kind in ("linear", "quadratic") else None
+
+
+class HeldOutError(_Open):
+    """A rig model's error against Blender's evaluated mesh on held-out seeded random poses (face vertices:
+    those some channel moves), in metres and in face heights."""
+
+    poses: int
+    max_m: float
+    mean_m: float
+    max_face: float
+    mean_face: float
+
+
+RigModelCheck.model_rebuild()
 
 
 class Registration(_Open):

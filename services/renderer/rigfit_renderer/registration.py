@@ -270,12 +270,32 @@ def export_rig_model(out: Path, reg: Registration) -> None:
     except Exception as e:  # noqa: BLE001 - the model is an optional accelerator: never fail a registration
         log.exception("rig model export failed")
         reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=scrub_paths(f"export failed: {e}")[:300])
-    if not reg.rig_model.exact:
+    if not reg.rig_model.exact and (reg.model_extra or {}).get("control_rig") is not None:
+        fit_channel_model(out, reg)
+    if not reg.rig_model.exact and reg.rig_model.kind is None:
         reg.warnings.append(f"rig model not exact (render-only fitting methods): {reg.rig_model.reason}")
     reg.warnings = [scrub_paths(w) for w in reg.warnings]  # file names only: never where they lie here
     log.info("rig model: exact=%s max_error=%.3g m (%.2f s)", reg.rig_model.exact, reg.rig_model.max_error,
              time.perf_counter() - t0)
     reg.save(out)
+
+
+def fit_channel_model(out: Path, reg: Registration) -> None:
+    """A control rig whose LBS model is not exact: fit channel_model.npz from Blender's mesh and record its
+    kind and held-out error in reg.rig_model (channel_model_fit.py; a failure leaves the rig render-only)."""
+    from .channel_model_fit import fit_and_check
+
+    try:
+        kind, err, seconds = fit_and_check(out, reg)
+    except Exception as e:  # noqa: BLE001 - an optional accelerator: never fail a registration
+        log.exception("channel model fit failed")
+        reg.warnings.append(scrub_paths(f"channel model not fitted (render-only fitting methods): {e}")[:300])
+        return
+    reg.rig_model.kind, reg.rig_model.heldout_error = kind, err
+    log.info("channel model: %s, held-out max %.3g m mean %.3g m (%.2f s)", kind, err.max_m, err.mean_m, seconds)
+    reg.warnings.append(f"rig model not exact ({reg.rig_model.reason}): fitting uses a {kind} channel model "
+                        f"instead (held-out error: mean {err.mean_face:.2%}, max {err.max_face:.2%} of the "
+                        "face height)")
 
 
 def render_maps(out: Path, engine: BlenderEngine, rig: Loaded, probed: ctl.Probed,

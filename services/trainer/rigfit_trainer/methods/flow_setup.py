@@ -23,16 +23,22 @@ _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> FlowSetup
 class FlowSetup:
     """Per rig model and control space: the torch rig model, face vertex rows, camera, background, face height."""
 
-    def __init__(self, reg, reg_dir: Path, space: ControlSpace):
+    def __init__(self, reg, reg_dir: Path, space: ControlSpace, kind: str = "lbs"):
         import torch
-
-        from rigfit_proto.rig_model import RigModel
-        from rigfit_trainer.rig_model import TorchRigModel
 
         self.camera = reg.camera.model_dump()
         self.background = np.asarray(reg.render.background, np.float64) * 255.0
-        model = RigModel.load(reg_dir)
-        self.full = TorchRigModel(model, space, camera=self.camera)
+        if kind == "lbs":
+            from rigfit_proto.rig_model import RigModel
+            from rigfit_trainer.rig_model import TorchRigModel
+
+            self.full = TorchRigModel(RigModel.load(reg_dir), space, camera=self.camera)
+        else:  # a control rig: the channel model fitted at registration
+            from rigfit_proto.channel_model import ChannelModel
+            from rigfit_trainer.channel_model import TorchChannelModel
+
+            self.full = TorchChannelModel(ChannelModel.load(reg_dir), space, camera=self.camera)
+        self.kind = kind
         self.space = space
         free = np.argwhere(space.free)
         head = getattr(space, "head_row", None)
@@ -122,30 +128,35 @@ class FlowSetup:
 
 
 def setup_for(ctx, space: ControlSpace) -> FlowSetup:
-    """The cached FlowSetup of a registration context, after checking it has an exact rig model (ValueError)."""
+    """The cached FlowSetup of a registration context, after checking it has a rig model flow can use
+    (ValueError otherwise): the exact LBS model (rig_model.npz, rig_model.exact), or for a control rig the
+    channel model (channel_model.npz, rig_model.kind "linear" or "quadratic")."""
     if ctx is None:
-        raise ValueError("method flow needs an exact rig model and the registration context it comes with "
+        raise ValueError("method flow needs a rig model and the registration context it comes with "
                          "(RegContext; or use approximator)")
+    from rigfit_proto.channel_model import FILENAME as CHANNEL_FILE
+    from rigfit_proto.channel_model import ChannelModelError
     from rigfit_proto.rig_model import FILENAME, RigModelError
 
     folder = Path(ctx.folder)
-    npz = folder / FILENAME
     rm = ctx.rig_model
-    if rm is None or not rm.exact or not npz.is_file():
+    kind = rm.fit_model if rm is not None else None
+    npz = folder / (CHANNEL_FILE if kind in ("linear", "quadratic") else FILENAME)
+    if kind is None or not npz.is_file():
         why = ("registration.json has no rig_model (register again)" if rm is None else
                f"rig_model.exact is false ({rm.reason or 'max error ' + format(rm.max_error, '.2g') + ' m'})"
-               if not rm.exact else f"{npz} is missing (register again)")
+               if kind is None else f"{npz.name} is missing (register again)")
         raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
-                         f"rig_model.exact): {why}: use approximator")
-    key = (str(folder.resolve()), npz.stat().st_mtime_ns, tuple(space.names),
+                         f"rig_model.exact) or a control rig's channel model: {why}: use approximator")
+    key = (str(folder.resolve()), kind, npz.stat().st_mtime_ns, tuple(space.names),
            space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
     if key not in _CACHE:
         if len(_CACHE) > 4:
             _CACHE.clear()
         try:
-            _CACHE[key] = FlowSetup(ctx.registration, folder, space)
-        except RigModelError as e:
-            raise ValueError(f"method flow needs an exact rig model: {e}: use approximator") from None
+            _CACHE[key] = FlowSetup(ctx.registration, folder, space, kind)
+        except (RigModelError, ChannelModelError) as e:
+            raise ValueError(f"method flow needs a readable rig model: {e}: use approximator") from None
     return _CACHE[key]
 
 

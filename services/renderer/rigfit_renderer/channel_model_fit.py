@@ -1,0 +1,164 @@
+"""Fit the channel model (rigfit_proto.channel_model) of a control rig from Blender's evaluated mesh.
+
+`fit_and_check(folder, reg)` runs at registration on the loaded scene, after the LBS rig model was found not
+exact: per free channel of each facial control (its search space) and per registered shape key, the mesh
+is evaluated at the channel's two sample deltas (channel_model.sample_points: the ends of its range), the
+others neutral. Per vertex that gives a quadratic along the channel (kind "quadratic") and its least-squares
+line through neutral and the samples (kind "linear"). Both are checked on HELDOUT_POSES seeded random poses
+of all channels at once (rig_model_export.random_poses, another seed); the kind with the lower mean error
+on the face vertices is kept, written to `folder/channel_model.npz`, and its error returned
+(registration.json rig_model.kind and heldout_error). Cost: two mesh evaluations per free channel plus the
+held-out poses. Restores the neutral pose.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import bpy
+import mathutils
+import numpy as np
+
+from rigfit_proto.channel_model import ChannelModel, fit_axis, sample_points
+from rigfit_proto.registration import HeldOutError, Registration
+
+from .rig_model_export import random_poses
+from .rigdata import evaluated_positions
+
+log = logging.getLogger("rigfit.renderer.channel_model")
+HELDOUT_POSES = 8
+HELDOUT_SEED = 20251221
+MOVE_TOL = 1e-6  # face heights: a vertex some channel moves by less than this is not a row of the model
+
+
+class _Poser:
+    """Sets the facial controls and registered shape keys to neutral + deltas; restores the neutral."""
+
+    def __init__(self, reg: Registration):
+        self.arm = bpy.data.objects[reg.rig.armature]
+        self.pb = self.arm.pose.bones
+        self.controls = {c.name: c for c in reg.facial_controls}
+        self.keys = {}
+        for sk in reg.shape_keys:
+            obj = bpy.data.objects.get(sk.mesh)
+            kb = obj.data.shape_keys.key_blocks.get(sk.name) if obj and obj.data.shape_keys else None
+            if kb is not None:
+                self.keys[f"{sk.mesh}/{sk.name}"] = (kb, float(kb.value), tuple(sk.range))
+        self.saved = {n: (self.pb[n].location.copy(), self.pb[n].rotation_quaternion.copy()) for n in self.controls}
+
+    def set(self, deltas: dict[tuple[str, int], float]) -> None:
+        per: dict[str, np.ndarray] = {}
+        for (row, axis), d in deltas.items():
+            per.setdefault(row, np.zeros(6))[axis] = d
+        for name, c in self.controls.items():
+            d = per.get(name, np.zeros(6))
+            self.pb[name].location = mathutils.Vector(c.neutral.location) + mathutils.Vector(d[:3])
+            q = mathutils.Quaternion(c.neutral.rotation_quaternion) @ \
+                mathutils.Euler(np.radians(d[3:]), "XYZ").to_quaternion()
+            q.normalize()
+            self.pb[name].rotation_quaternion = q
+        for key, (kb, value, _) in self.keys.items():
+            kb.value = value + float(per.get(key, np.zeros(6))[0])
+
+    def restore(self) -> None:
+        for name, (loc, q) in self.saved.items():
+            self.pb[name].location, self.pb[name].rotation_quaternion = loc, q
+        for kb, value, _ in self.keys.values():
+            kb.value = value
+
+
+def channels(reg: Registration, poser: _Poser) -> list[tuple[str, int, float, float]]:
+    """(row, axis, lo, hi) of every free channel: the controls' search spaces, the shape keys' ranges."""
+    out = []
+    for c in reg.facial_controls:
+        ss = c.search_space
+        for axis, (lo, hi) in enumerate(list(ss.location) + list(ss.rotation_euler_deg)):
+            if hi > lo:
+                out.append((c.name, axis, float(lo), float(hi)))
+    for key, (_, value, (lo, hi)) in poser.keys.items():
+        if hi - value > lo - value:
+            out.append((key, 0, float(lo - value), float(hi - value)))
+    return out
+
+
+def _heldout_deltas(reg: Registration, poser: _Poser) -> list[dict[tuple[str, int], float]]:
+    """The held-out random poses as channel deltas (rig_model_export.random_poses, neutral pose left out)."""
+    out = []
+    for bones, keys in random_poses(reg, HELDOUT_POSES, HELDOUT_SEED)[1:]:
+        d: dict[tuple[str, int], float] = {}
+        for name, (loc, q) in bones.items():
+            c = reg.control(name)
+            dl = np.asarray(loc) - np.asarray(c.neutral.location)
+            rel = mathutils.Quaternion(c.neutral.rotation_quaternion).inverted() @ q
+            de = np.degrees(np.asarray(rel.to_euler("XYZ")))
+            for axis, v in enumerate([*dl, *de]):
+                d[(name, axis)] = float(v)
+        for key, value in keys.items():
+            if key in poser.keys:
+                d[(key, 0)] = float(value) - poser.keys[key][1]
+        out.append(d)
+    return out
+
+
+def fit_and_check(folder, reg: Registration) -> tuple[str, HeldOutError, float]:
+    """Fit, choose and save the channel model (module docstring): (kind, held-out error, seconds of it)."""
+    import time
+
+    t0 = time.perf_counter()
+    meshes = list(getattr(reg, "skinned_meshes", None) or [])
+    face = float(getattr(reg, "face_height", 0.0) or 0.0) or 1.0
+    poser = _Poser(reg)
+    chans = channels(reg, poser)
+    try:
+        poser.set({})
+        v0 = evaluated_positions(meshes)
+        lin, quad = [], []
+        for row, axis, lo, hi in chans:
+            samples = []
+            for d in sample_points(lo, hi):
+                poser.set({(row, axis): d})
+                samples.append((d, evaluated_positions(meshes)))
+            a, b = fit_axis(v0, samples)
+            quad.append((a, b))
+            ds = np.array([d for d, _ in samples])
+            moved = np.stack([v - v0 for _, v in samples])  # (S, V, 3)
+            lin.append(np.tensordot(ds, moved, axes=1) / float(ds @ ds))  # least-squares slope through 0
+        truth = []
+        held = _heldout_deltas(reg, poser)
+        for d in held:
+            poser.set(d)
+            truth.append(evaluated_positions(meshes))
+    finally:
+        poser.restore()
+        evaluated_positions(meshes)
+    n_v = len(v0)
+    a_q = np.stack([a for a, _ in quad], -1) if chans else np.zeros((n_v, 3, 0))
+    b_q = np.stack([b for _, b in quad], -1) if chans else np.zeros((n_v, 3, 0))
+    a_l = np.stack(lin, -1) if chans else np.zeros((n_v, 3, 0))
+    span = np.array([max(abs(lo), abs(hi)) for _, _, lo, hi in chans])
+    reach = (np.abs(a_q) * span + np.abs(b_q) * span ** 2).max(axis=(1, 2), initial=0.0)
+    rows = np.flatnonzero(reach > MOVE_TOL * face)
+    offsets = np.cumsum([0] + [len(bpy.data.objects[m].data.vertices) for m in meshes])
+
+    def model(kind: str) -> ChannelModel:
+        a, b = (a_l, np.zeros_like(a_l)) if kind == "linear" else (a_q, b_q)
+        return ChannelModel(
+            kind=kind, channel_row=np.array([c[0] for c in chans], np.str_),
+            channel_axis=np.array([c[1] for c in chans], np.int64),
+            channel_range=np.array([[c[2], c[3]] for c in chans], np.float64).reshape(-1, 2),
+            mesh_names=np.array(meshes, np.str_), mesh_offsets=np.asarray(offsets, np.int64), neutral=v0,
+            rows=rows.astype(np.int64), linear=a[rows].astype(np.float32), quadratic=b[rows].astype(np.float32))
+
+    results = {}
+    for kind in ("linear", "quadratic"):
+        m = model(kind)
+        errs = np.stack([np.linalg.norm(m.evaluate(d) - t, axis=1)[rows] for d, t in zip(held, truth)])
+        results[kind] = (m, errs)
+        log.info("channel model %s: held-out max %.4g m, mean %.4g m", kind, errs.max(initial=0.0),
+                 errs.mean() if errs.size else 0.0)
+    kind = min(results, key=lambda k: (float(results[k][1].mean()) if results[k][1].size else 0.0, k != "linear"))
+    m, errs = results[kind]
+    m.save(folder)
+    mx, mean = float(errs.max(initial=0.0)), float(errs.mean()) if errs.size else 0.0
+    err = HeldOutError(poses=len(held), max_m=mx, mean_m=mean, max_face=mx / face, mean_face=mean / face)
+    return kind, err, time.perf_counter() - t0
