@@ -100,8 +100,32 @@ def _heldout_deltas(reg: Registration, poser: _Poser) -> list[dict[tuple[str, in
     return out
 
 
-def fit_and_check(folder, reg: Registration) -> tuple[str, HeldOutError, float]:
-    """Fit, choose and save the channel model (module docstring): (kind, held-out error, seconds of it)."""
+def batches(chans: list[tuple[str, int, float, float]], support: dict[str, np.ndarray] | None) -> list[list[int]]:
+    """Channels sampled together: greedily, a channel joins the first batch holding no channel of its row and
+    no row whose support (the vertices it moves) meets its own; rows without a support are sampled alone."""
+    out: list[list[int]] = []
+    used: list[np.ndarray | None] = []
+    rows_of: list[set[str]] = []
+    for i, (row, _, _, _) in enumerate(chans):
+        sup = None if support is None else support.get(row)
+        for b, members in enumerate(out):
+            if sup is not None and used[b] is not None and row not in rows_of[b] and not (used[b] & sup).any():
+                members.append(i)
+                used[b] = used[b] | sup
+                rows_of[b].add(row)
+                break
+        else:
+            out.append([i])
+            used.append(None if sup is None else sup.copy())
+            rows_of.append({row})
+    return out
+
+
+def fit_and_check(folder, reg: Registration,
+                  support: dict[str, np.ndarray] | None = None) -> tuple[str, HeldOutError, float]:
+    """Fit, choose and save the channel model (module docstring): (kind, held-out error, seconds of it).
+    `support`: {control: (V,) bool, the vertices it moves (registration's probes)}: channels of controls with
+    disjoint supports are sampled in one evaluation, each read on its own support (batches)."""
     import time
 
     t0 = time.perf_counter()
@@ -112,17 +136,24 @@ def fit_and_check(folder, reg: Registration) -> tuple[str, HeldOutError, float]:
     try:
         poser.set({})
         v0 = evaluated_positions(meshes)
+        sampled: dict[int, list[tuple[float, np.ndarray]]] = {i: [] for i in range(len(chans))}
+        for members in batches(chans, support):
+            for k in range(2):
+                pts = {i: sample_points(chans[i][2], chans[i][3])[k] for i in members}
+                poser.set({(chans[i][0], chans[i][1]): d for i, d in pts.items()})
+                got = evaluated_positions(meshes)
+                for i, d in pts.items():
+                    sup = support.get(chans[i][0]) if support is not None and len(members) > 1 else None
+                    sampled[i].append((d, got if sup is None else np.where(sup[:, None], got, v0)))
         lin, quad = [], []
-        for row, axis, lo, hi in chans:
-            samples = []
-            for d in sample_points(lo, hi):
-                poser.set({(row, axis): d})
-                samples.append((d, evaluated_positions(meshes)))
+        for i in range(len(chans)):
+            samples = sampled[i]
             a, b = fit_axis(v0, samples)
             quad.append((a, b))
             ds = np.array([d for d, _ in samples])
             moved = np.stack([v - v0 for _, v in samples])  # (S, V, 3)
             lin.append(np.tensordot(ds, moved, axes=1) / float(ds @ ds))  # least-squares slope through 0
+        log.info("channel model: %d channels sampled in %d evaluations", len(chans), 2 * len(batches(chans, support)))
         truth = []
         held = _heldout_deltas(reg, poser)
         for d in held:

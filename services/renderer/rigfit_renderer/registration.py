@@ -38,6 +38,7 @@ from .rig_facts import bone_facts
 from .rigdata import bone_tree, evaluated_positions, mesh_weights, own_weight, subtree_weight
 
 log = logging.getLogger("rigfit.renderer.registration")
+SUPPORT_TOL = 0.01  # of the probe tolerance: a vertex a control's probe moves more is in its support
 
 
 @dataclass
@@ -96,7 +97,8 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         save_scene(out, reg)
     engine = BlenderEngine()
     engine.load(out)
-    export_rig_model(out, reg)
+    support = {c: np.maximum(p.location, p.rotation) > SUPPORT_TOL * probed.tol for c, p in probed.probes.items()}
+    export_rig_model(out, reg, support)
     render_maps(out, engine, rig, probed, facial, bake=is_control_rig)
     for w in reg.warnings:
         log.warning("%s", w)
@@ -258,7 +260,7 @@ def _pack_warning(error: str) -> str:
     return f"some textures could not be packed: {untraced(error)[:200]}"
 
 
-def export_rig_model(out: Path, reg: Registration) -> None:
+def export_rig_model(out: Path, reg: Registration, support: dict | None = None) -> None:
     """Export rig_model.npz from the loaded scene, check it against Blender, record it (never fails the
     registration: a failed export is `exact: false` with the reason); scrub paths from every warning; save
     registration.json."""
@@ -271,7 +273,7 @@ def export_rig_model(out: Path, reg: Registration) -> None:
         log.exception("rig model export failed")
         reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=scrub_paths(f"export failed: {e}")[:300])
     if not reg.rig_model.exact and (reg.model_extra or {}).get("control_rig") is not None:
-        fit_channel_model(out, reg)
+        fit_channel_model(out, reg, support)
     if not reg.rig_model.exact and reg.rig_model.kind is None:
         reg.warnings.append(f"rig model not exact (render-only fitting methods): {reg.rig_model.reason}")
     reg.warnings = [scrub_paths(w) for w in reg.warnings]  # file names only: never where they lie here
@@ -280,13 +282,14 @@ def export_rig_model(out: Path, reg: Registration) -> None:
     reg.save(out)
 
 
-def fit_channel_model(out: Path, reg: Registration) -> None:
+def fit_channel_model(out: Path, reg: Registration, support: dict | None) -> None:
     """A control rig whose LBS model is not exact: fit channel_model.npz from Blender's mesh and record its
-    kind and held-out error in reg.rig_model (channel_model_fit.py; a failure leaves the rig render-only)."""
+    kind and held-out error in reg.rig_model (channel_model_fit.py; a failure leaves the rig render-only).
+    `support`: per control the vertices its probe moved (controls with disjoint ones are sampled together)."""
     from .channel_model_fit import fit_and_check
 
     try:
-        kind, err, seconds = fit_and_check(out, reg)
+        kind, err, seconds = fit_and_check(out, reg, support)
     except Exception as e:  # noqa: BLE001 - an optional accelerator: never fail a registration
         log.exception("channel model fit failed")
         reg.warnings.append(scrub_paths(f"channel model not fitted (render-only fitting methods): {e}")[:300])
