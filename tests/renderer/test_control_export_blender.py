@@ -2,7 +2,7 @@
 exported to .blend and re-imported onto the ORIGINAL rig file (the action appended and assigned) reproduces
 the face of the rig posed directly (evaluated mesh, 1e-5 face heights). FBX and glTF bake every bone's visual
 motion; their controls' curves re-imported onto the original rig are measured, not exact (docs/control_rigs.md):
-the test checks they re-import and move the face the right way (closer than neutral)."""
+the test checks they re-import, with an error below the motion between the frames."""
 
 from __future__ import annotations
 
