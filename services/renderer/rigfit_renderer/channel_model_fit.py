@@ -7,8 +7,9 @@ others neutral. Per vertex that gives a quadratic along the channel (kind "quadr
 line through neutral and the samples (kind "linear"). Both are checked on HELDOUT_POSES seeded random poses
 of all channels at once (rig_model_export.random_poses, another seed); the kind with the lower mean error
 on the face vertices is kept, written to `folder/channel_model.npz`, and its error returned
-(registration.json rig_model.kind and heldout_error). Cost: two mesh evaluations per free channel plus the
-held-out poses. Restores the neutral pose.
+(registration.json rig_model.kind and heldout_error). Cost: two mesh evaluations per batch of channels
+(`batches`: controls that move disjoint vertices are sampled together) plus the held-out poses. Restores
+the neutral pose.
 """
 
 from __future__ import annotations

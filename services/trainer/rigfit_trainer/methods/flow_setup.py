@@ -1,7 +1,8 @@
 """Method flow's per-rig setup (cached per registration folder and control space) and its image-space helpers.
 
-`setup_for(ctx, space)` checks the registration (a methods.base.RegContext) has an exact rig model (ValueError otherwise, naming
-what to do) and returns a FlowSetup: the torch rig model of the space, the face vertices (some facial control
+`setup_for(ctx, space)` checks the registration (a methods.base.RegContext) has a rig model flow can use, the
+exact LBS model or a control rig's channel model (ValueError otherwise, naming what to do), and returns a
+FlowSetup: the torch model of the space (rig_model.TorchRigModel or channel_model.TorchChannelModel), the face vertices (some facial control
 moves them), the rigid ones (no facial control moves them: what the 2D stabilisation is measured on), the
 static ones (not the head either: the body, the camera's anchor when the head is fitted), the face height,
 and the similarity's centre and scale in pixels. Helpers: `apply_similarity`, `sample_field` (bilinear
