@@ -20,3 +20,19 @@ def test_quick_zoo_prints_one_row_per_variant(tmp_path):
         assert 0 <= float(mean) <= float(worst) and worse.endswith("%") and float(s_frame) > 0
         assert float(drift) >= 0  # the neutral GT was fitted too
     assert (tmp_path / "rigs" / "sample-units_0.1.blend").is_file()
+
+
+def test_generated_rigify_base_rig_is_made_once_and_fitted_with_flow(tmp_path):
+    sys.path.insert(0, str(REPO / "bench"))
+    import zoo
+
+    first = zoo.base_file("rigify", tmp_path)
+    assert first == tmp_path / "rigs" / "rigify.blend" and first.stat().st_size > 1_000_000
+    stamp = first.stat().st_mtime_ns
+    assert zoo.base_file("rigify", tmp_path).stat().st_mtime_ns == stamp  # cached, not made again
+    reg = tmp_path / "reg"
+    reg.mkdir()
+    for rig_model, method in (({"exact": False, "max_error": 0.1, "kind": "quadratic"}, "flow"),
+                              ({"exact": False, "max_error": 0.1}, "approximator")):
+        (reg / "registration.json").write_text(__import__("json").dumps({"rig_model": rig_model}))
+        assert zoo.default_method(reg) == method

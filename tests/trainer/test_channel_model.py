@@ -119,3 +119,13 @@ def test_flow_setup_takes_the_channel_model(tmp_path, monkeypatch):
     (tmp_path / "channel_model.npz").unlink()
     with pytest.raises(ValueError, match="channel_model.npz is missing"):
         flow_setup.setup_for(ctx, Space())
+
+
+def test_keep_start_defaults_to_the_channel_value_only_on_a_channel_model():
+    from rigfit_trainer.methods import flow
+
+    lbs, channel = types.SimpleNamespace(kind="lbs"), types.SimpleNamespace(kind="quadratic")
+    assert flow.Method()._keep_start_fraction(lbs) == 0.0
+    assert flow.Method()._keep_start_fraction(channel) == flow.CHANNEL_KEEP_START > 0
+    assert flow.Method(keep_start=0.0)._keep_start_fraction(channel) == 0.0  # given: as given
+    assert flow.Method(keep_start=0.3)._keep_start_fraction(lbs) == 0.3

@@ -52,7 +52,8 @@ moved head), a second descent starts from the start's image aligned onto the tar
 rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
 fit's S is a candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
 (imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit
-(a fit is never worse than its start; `self.start_gain` holds the fraction). Shape-key rows of the space
+(a fit is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel
+model `keep_start` defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space
 (params.py) are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
 controls) is cached in the process (rig model, face, rigid and static vertices).
 
@@ -73,6 +74,9 @@ from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_sim
                                                 setup_for, visible)
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
+
+CHANNEL_KEEP_START = 0.15  # keep_start's default on a control rig's channel model
+
 
 class Method:
     """Dense flow + robust LM through the rig model + render-in-the-loop refinement (module docstring)."""
@@ -300,6 +304,13 @@ class Method:
         self._keep_start(s, tracker, goal, u0, start_img, warm)
         return tracker.result(why)
 
+    def _keep_start_fraction(self, s: FlowSetup) -> float:
+        """`keep_start` as given; not given: 0 on the exact LBS model, CHANNEL_KEEP_START on a control rig's
+        channel model (its many redundant controls explain a damaged frame's noise: docs/control_rigs.md)."""
+        if "keep_start" in self.options.model_fields_set or getattr(s, "kind", "lbs") == "lbs":
+            return float(self.options.keep_start)
+        return CHANNEL_KEEP_START
+
     def _keep_start(self, s: FlowSetup, tracker: Tracker, goal: np.ndarray, u0: np.ndarray, start_img: list,
                     warm: bool) -> None:
         """A face change must explain the frame better than the start pose under the fit's similarity (the
@@ -313,7 +324,7 @@ class Method:
         prepared = prepare(view)
         start, best = affine_loss(prepared, goal), affine_loss(prepare(tracker.best_image), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
-        if not warm and self.start_gain < float(self.options.keep_start):
+        if not warm and self.start_gain < self._keep_start_fraction(s):
             tracker.best_u, tracker.best_image = np.array(u0, copy=True), view
             tracker.best_loss = pixel_loss(prepared, goal)
 
