@@ -93,7 +93,7 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     from rigfit_renderer import render as rp
     from rigfit_renderer.engine import BlenderEngine
 
-    eng, t = BlenderEngine(), now()
+    eng, t = BlenderEngine(lean=True), now()  # as a render worker runs it
     reg = eng.load(reg_dir)
     load_s = now() - t
     arm = bpy.data.objects[reg.rig.armature]

@@ -34,7 +34,10 @@ SCENE_FILE = "scene.blend"
 class BlenderEngine:
     """Holds one registered rig at a time in this process's bpy session (bpy is process-global)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, lean: bool = False) -> None:
+        """`lean`: the engine only renders (a render worker): the offscreen draw may keep Blender from
+        evaluating what is out of frame (offscreen.OffscreenView)."""
+        self.lean = lean
         self.registration: Registration | None = None
         self.folder: Path | None = None
         self._neutral: dict[str, tuple] = {}
@@ -93,7 +96,7 @@ class BlenderEngine:
         """An offscreen view of the loaded scene (the GPU module works after one Workbench render)."""
         self.apply(Pose())
         render_path.render_rgb(bpy.context.scene)
-        return OffscreenView(bpy.context.scene, self.registration.render)
+        return OffscreenView(bpy.context.scene, self.registration.render, lean=self.lean)
 
     def compare_offscreen(self) -> tuple[ImageCheck, np.ndarray, np.ndarray] | None:
         """Both paths' neutral frames and how far apart they are, leaving the offscreen path on; None (and

@@ -120,13 +120,16 @@ def _corner_colours(mesh: bpy.types.Mesh, attribute: str | None) -> np.ndarray |
 class OffscreenView:
     """Draws the scene's render-visible meshes from the scene camera (module docstring)."""
 
-    def __init__(self, scene: bpy.types.Scene, render: RenderSettings) -> None:
+    def __init__(self, scene: bpy.types.Scene, render: RenderSettings, *, lean: bool = False) -> None:
+        """`lean`: hide from the viewport depsgraph what the draw does not need (render workers, which only
+        draw; not where something else reads evaluated meshes: registration, the metric, exports)."""
         if render.color_type not in SUPPORTED_COLOR or render.light not in SUPPORTED_LIGHT or render.cavity:
             raise OffscreenUnavailable(f"no offscreen shading for light {render.light}, colour {render.color_type}")
         if render.view_transform not in ("Standard", "Raw"):
             raise OffscreenUnavailable(f"no offscreen view transform {render.view_transform}")
         self.scene = scene
         self.render = render
+        self.lean = lean
         self.width, self.height = scene.render.resolution_x, scene.render.resolution_y
         try:
             self.offscreen = gpu.types.GPUOffScreen(self.width, self.height, format="RGBA32F")
@@ -140,16 +143,19 @@ class OffscreenView:
 
     # -- setup ------------------------------------------------------------------------------
     def _collect(self) -> list[_Mesh]:
-        """The render-visible meshes with triangles near the frame. The viewport depsgraph the draw evaluates
-        is made to hold just those: render-visible meshes hidden in the viewport are shown, the other
-        geometry and the meshes with nothing near the frame are hidden (hide_viewport; a hidden object that
-        others depend on is still evaluated, and Workbench renders follow hide_render, untouched)."""
+        """The render-visible meshes with triangles near the frame. Render-visible meshes hidden in the
+        viewport are shown (the draw evaluates the viewport depsgraph). Lean: the other geometry and the
+        meshes with nothing near the frame are hidden from it (hide_viewport: never evaluated unless another
+        object depends on them; Workbench renders follow hide_render, untouched)."""
         view_layer = bpy.context.view_layer
         for obj in self.scene.objects:
             if obj.type in HIDEABLE:
-                obj.hide_viewport = not _render_visible(obj, view_layer)
-                if not obj.hide_viewport and obj.hide_get(view_layer=view_layer):
+                shown = _render_visible(obj, view_layer)
+                if shown and (obj.hide_viewport or obj.hide_get(view_layer=view_layer)):
+                    obj.hide_viewport = False
                     obj.hide_set(False, view_layer=view_layer)
+                elif not shown and self.lean:
+                    obj.hide_viewport = True
         depsgraph = bpy.context.evaluated_depsgraph_get()
         cam = self.scene.camera
         to_clip = np.array(cam.calc_matrix_camera(depsgraph, x=self.width, y=self.height)
@@ -160,7 +166,7 @@ class OffscreenView:
                 mesh = self._mesh(obj, obj.evaluated_get(depsgraph), to_clip)
                 if mesh is not None:
                     meshes.append(mesh)
-                else:
+                elif self.lean:
                     obj.hide_viewport = True
         if not meshes:
             raise OffscreenUnavailable("no render-visible mesh in the frame")
