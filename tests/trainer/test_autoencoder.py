@@ -313,7 +313,7 @@ def sample(registered):
         yield folder, space, render, target, truth, pixel_loss(prepare(neutral), prepare(target))
 
 
-def fit_and_check(sample, options: dict, iterations: int):
+def fit_and_check(sample, options: dict, iterations: int, beat_neutral: bool = True):
     folder, space, render, target, truth, neutral_loss = sample
     res = Method(seed=0, threads=1, **options).fit(target, space, render, Budget(renders=2000, iterations=iterations))
     again = pixel_loss(prepare(render([res.u])[0]), prepare(target))
@@ -322,16 +322,18 @@ def fit_and_check(sample, options: dict, iterations: int):
             f"(neutral {neutral_loss:.5f}), jaw rot X u {res.u[jaw, 3]:.3f} (truth 0.9)")
     assert res.renders <= 2000 and res.iterations == iterations and res.stopped == "budget"
     assert again == pytest.approx(res.loss, abs=1e-6)  # the reported loss is that of the returned pose
-    assert res.loss < neutral_loss, line
+    assert res.loss < neutral_loss if beat_neutral else res.loss <= neutral_loss, line
     return res, line
 
 
 @needs_bpy
-def test_thesis_loop_on_the_sample_rig_beats_neutral(sample):
-    """The faithful loop: its best pose beats neutral (early on: later it drifts, see the method docstring)."""
-    res, line = fit_and_check(sample, {}, iterations=30)
+def test_thesis_loop_on_the_sample_rig_is_never_worse_than_its_start(sample):
+    """The faithful loop: its start (neutral) is rendered and offered first, so its best pose is never worse
+    than neutral; whether 30 iterations beat it is a coin toss (4% better on Workbench frames, 0.3% worse
+    on offscreen ones before the start was offered: docs/fitting.md)."""
+    res, line = fit_and_check(sample, {}, iterations=30, beat_neutral=False)
     print(f"autoencoder (thesis loop): {line}")
-    assert res.renders == 30
+    assert res.renders == 31  # the start, then one render per iteration
 
 
 @needs_bpy

@@ -182,6 +182,8 @@ class Method:
                 ld.backward()
                 opt_d.step()
 
+        if not seen_t and tracker.exhausted() is None and (tracker.left() is None or tracker.left() > 1):
+            observe([u0])  # the start is a candidate too: the fit is never worse than its start
         t1 = None  # (1, C*6) last iteration's encoding, detached
         since_best, stopped = 0, None
         while True:
