@@ -191,8 +191,9 @@ def test_unknown_or_bad_options_are_refused():
 def test_render_budget_is_exact_and_the_best_render_is_returned():
     space, render, target = fake_problem()
     res = Method(**FAST).fit(target, space, render, Budget(renders=7))
-    assert res.stopped == "budget" and res.renders == 7 and res.iterations == 7
-    assert render.calls == 7 and len(render.seen) == 7  # one image per iteration
+    assert res.stopped == "budget" and res.renders == 7 and res.iterations == 6
+    assert render.calls == 7 and len(render.seen) == 7  # the start, then one image per iteration
+    assert np.array_equal(render.seen[0], space.neutral())  # the start is a candidate
     assert res.u.shape == (3, 6)
     assert res.loss == pytest.approx(min(render.losses))
     assert res.loss == pytest.approx(pixel_loss(prepare(render.image(res.u)), prepare(target)))
@@ -217,7 +218,7 @@ def test_iteration_and_time_budgets_and_the_stop_event():
     res = Method(preview_every=1, **FAST).fit(target, space, FakeRender(), Budget(renders=100), progress=progress,
                                               stop=stop)
     assert res.stopped == "stopped" and res.iterations == 3 and [p.iteration for p in seen] == [1, 2, 3]
-    assert seen[-1].preview.shape == (256, 256, 3) and seen[-1].renders == 3
+    assert seen[-1].preview.shape == (256, 256, 3) and seen[-1].renders == 4  # the start + 3 iterations
     assert {"pixel", "encoder", "decoder", "image", "step", "penalty"} <= set(seen[-1].losses)
 
 
