@@ -40,6 +40,7 @@ from .fit import FrameFit, fit_frame, frame_fields, job_space, load_encoder, poo
 from .imaging import pixel_loss, prepare
 from .methods.base import Progress, RegContext
 from .params import ControlSpace, HeadRow
+from .timing import timed_fn
 
 
 def build_method(name: str, options: dict, ctx: RegContext):
@@ -70,7 +71,7 @@ class RigPipeline:
         self.ctx, self.space = rig_space(reg_dir, options, reg=reg, head=head)
         self.reg = self.ctx.registration
         self.rig = rig if rig is not None else pool.add_rig(reg_dir)
-        self.render = pool_render(pool, self.rig, self.space)
+        self.render = timed_fn("render", pool_render(pool, self.rig, self.space))  # timing: off unless enabled
         self.method_name = resolve_method(options.method, self.reg)
         self.method = build_method(self.method_name, options.method_options, self.ctx)
         (self.neutral_img,) = self.render([self.space.neutral()])

@@ -72,6 +72,7 @@ from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_sim
                                                 setup_for, visible)
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
+from rigfit_trainer.timing import timed
 
 class Method:
     """Dense flow + robust LM through the rig model + render-in-the-loop refinement (module docstring)."""
@@ -98,11 +99,12 @@ class Method:
         px_all = apply_similarity(sim, q_all, s.centre)
         vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o.vis_cell),
                           o.vis_depth * s.face_height)
-        a = normalised_gray(view, o.blur)
-        b = normalised_gray(target, o.blur)
-        dis = cv2.DISOpticalFlow_create(o.preset)
-        fwd = dis.calc(a, b, None)
-        bwd = dis.calc(b, a, None) if o.fb_tol else None
+        with timed("flow"):
+            a = normalised_gray(view, o.blur)
+            b = normalised_gray(target, o.blur)
+            dis = cv2.DISOpticalFlow_create(o.preset)
+            fwd = dis.calc(a, b, None)
+            bwd = dis.calc(b, a, None) if o.fb_tol else None
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
         # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
@@ -210,8 +212,9 @@ class Method:
         xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
         us = np.repeat(u[None], len(xs), axis=0)
         us[:, fi[:, 0], fi[:, 1]] = xs
-        qs = s.pixels(us, s.solve_rows(o.face_tol)[idx])  # (D + 1, n, 2)
-        jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
+        with timed("jacobian"):
+            qs = s.pixels(us, s.solve_rows(o.face_tol)[idx])  # (D + 1, n, 2)
+            jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
         q = qs[0]
         c = np.asarray(s.centre, np.float64)
 
@@ -242,25 +245,26 @@ class Method:
             grad = np.einsum("nad,na->d", mj, res) / n + reg * dz
             return total, hess, grad
 
-        sv = sim.astype(np.float64).copy()
-        cur = terms(x, sv, False)[0]
-        mu = 1e-4
-        for _ in range(int(o.lm_iters)):
-            _, hess, grad = terms(x, sv, True)
-            improved = False
-            for _ in range(6):
-                step = -np.linalg.solve(hess + mu * np.diag(np.diag(hess) + 1e-9), grad)
-                xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
-                cn = terms(xn, sn, False)[0]
-                if cn < cur:
-                    x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
+        with timed("solve"):
+            sv = sim.astype(np.float64).copy()
+            cur = terms(x, sv, False)[0]
+            mu = 1e-4
+            for _ in range(int(o.lm_iters)):
+                _, hess, grad = terms(x, sv, True)
+                improved = False
+                for _ in range(6):
+                    step = -np.linalg.solve(hess + mu * np.diag(np.diag(hess) + 1e-9), grad)
+                    xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
+                    cn = terms(xn, sn, False)[0]
+                    if cn < cur:
+                        x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
+                        break
+                    mu *= 4
+                if not improved or np.abs(step).max() < 1e-6:
                     break
-                mu *= 4
-            if not improved or np.abs(step).max() < 1e-6:
-                break
-        out = u.copy()
-        out[free] = x
-        return out, sv
+            out = u.copy()
+            out[free] = x
+            return out, sv
 
     # -- the fit -------------------------------------------------------------------------------------------
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
@@ -283,8 +287,9 @@ class Method:
             if not start_img:
                 start_img.append(img)
             tracker.iterations += 1
-            view = s.warp(img, sim)
-            loss = pixel_loss(prepare(view), goal)
+            with timed("loss"):
+                view = s.warp(img, sim)
+                loss = pixel_loss(prepare(view), goal)
             tracker.offer(u, loss, view)
             if loss < best["loss"]:  # the similarity of the best fit goes with it
                 best["loss"], self.similarity = loss, sim
@@ -331,7 +336,8 @@ class Method:
             if (why := tracker.exhausted()) is not None:
                 return why, aligned
             if pending is None:
-                (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
+                with timed("correspond"):  # includes "flow"
+                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
                 if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
                     aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rigfit_trainer.params import ControlSpace
+from rigfit_trainer.timing import timed
 
 _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> FlowSetup
 
@@ -143,7 +144,8 @@ def setup_for(ctx, space: ControlSpace) -> FlowSetup:
         if len(_CACHE) > 4:
             _CACHE.clear()
         try:
-            _CACHE[key] = FlowSetup(ctx.registration, folder, space)
+            with timed("setup"):
+                _CACHE[key] = FlowSetup(ctx.registration, folder, space)
         except RigModelError as e:
             raise ValueError(f"method flow needs an exact rig model: {e}: use approximator") from None
     return _CACHE[key]
@@ -197,6 +199,11 @@ def normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
 def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
     """A rigid 2D motion (translation and rotation, as a similarity about s.centre) that moves the view onto
     the target, by ECC on a pyramid: for motions too large for the flow to follow. None if ECC fails."""
+    with timed("align"):
+        return _align_rigid(s, view, target, blur)
+
+
+def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
     import cv2
 
     a = normalised_gray(view, max(blur, 2.0)).astype(np.float32)
