@@ -1,4 +1,4 @@
-"""Where a fit's time goes: named counters of wall time, thread CPU time and calls, read by benchmarks.
+"""Where a fit's time goes: named counters of wall time, process CPU time and calls, read by benchmarks.
 
     t = timing.enable()            # a fresh Timings becomes the process's active one
     with timing.timed("flow"):     # adds wall / CPU seconds and one call to t under "flow" (thread-safe)
@@ -25,7 +25,7 @@ _NULL = contextlib.nullcontext()
 
 @dataclass
 class Timings:
-    """name -> [wall s, thread CPU s, calls]; `add` is the one writer (under a lock)."""
+    """name -> [wall s, process CPU s (all threads: torch and OpenCV use several), calls]; `add` is the one writer (under a lock)."""
 
     counters: dict[str, list[float]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -53,11 +53,11 @@ class _Span:
         self.t, self.name = t, name
 
     def __enter__(self):
-        self.w0, self.c0 = time.perf_counter(), time.thread_time()
+        self.w0, self.c0 = time.perf_counter(), time.process_time()
         return self
 
     def __exit__(self, *exc):
-        self.t.add(self.name, time.perf_counter() - self.w0, time.thread_time() - self.c0)
+        self.t.add(self.name, time.perf_counter() - self.w0, time.process_time() - self.c0)
         return False
 
 
