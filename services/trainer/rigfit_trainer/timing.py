@@ -86,6 +86,13 @@ def timed(name: str):
     return _NULL if t is None else _Span(t, name)
 
 
+def count(name: str, calls: int) -> None:
+    """Add `calls` to the counter `name` (no time): e.g. iterations of a loop."""
+    t = _ACTIVE
+    if t is not None:
+        t.add(name, 0.0, 0.0, calls)
+
+
 def timed_fn(name: str, fn: Callable) -> Callable:
     """`fn` whose every call is timed under `name` (when timing is on at the call)."""
     def wrapper(*args, **kwargs):

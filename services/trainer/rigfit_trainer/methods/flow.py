@@ -70,9 +70,10 @@ from rigfit_trainer.imaging import affine_loss, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
+from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
-from rigfit_trainer.timing import timed
+from rigfit_trainer.timing import count, timed
 
 class Method:
     """Dense flow + robust LM through the rig model + render-in-the-loop refinement (module docstring)."""
@@ -82,6 +83,7 @@ class Method:
     def __init__(self, ctx: RegContext | None = None, **options):
         self.options = FlowOptions.parse(options)
         self.ctx = ctx
+        self._jac, self._rank = JacobianCache(), None
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -112,7 +114,7 @@ class Method:
         sig = float(o.tensor_sigma)
         tensor = np.dstack([cv2.GaussianBlur(t, (0, 0), sig) for t in (ix * ix, ix * iy, iy * iy)])
 
-        def points(rows: np.ndarray):  # (indices into rows, goals, M) of the usable points among rows
+        def points(rows: np.ndarray, stable: bool = False):  # (indices into rows, goals, M) of the usable points
             p = px_all[rows]
             f = sample_field(fwd, p)
             ok = vis_all[rows] & np.isfinite(f).all(axis=1)
@@ -124,7 +126,11 @@ class Method:
             tr = t[:, 0] + t[:, 2]
             ok &= tr > 1e-12
             idx = np.flatnonzero(ok)
-            if len(idx) > o.max_points:
+            if stable:  # the Jacobian cache's rows (flow_jacobian)
+                if self._rank is None or len(self._rank) != len(rows):
+                    self._rank = bit_reversed_rank(len(rows))
+                idx = stable_subsample(idx, int(o.max_points), self._rank)
+            elif len(idx) > o.max_points:
                 idx = idx[np.linspace(0, len(idx) - 1, int(o.max_points)).round().astype(np.int64)]
             if o.aperture and len(idx):
                 c = float(np.median(tr[idx])) * float(o.aperture)
@@ -134,8 +140,9 @@ class Method:
             return idx, (p + f)[idx], mats
 
         rows = s.solve_rows(o.face_tol)
-        idx, goal, mats = points(rows)
+        idx, goal, mats = points(rows, stable=o.jac_reuse > 0)
         self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
+        self._q = q_all[rows[idx]]  # their rig-model pixels at u (the solve's linearisation point)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
         if o.similarity > 0 and len(anchor):
@@ -197,25 +204,20 @@ class Method:
         rest). Returns (new u, new similarity)."""
         o = self.options
         free = s.space.free
-        fi = np.argwhere(free)
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
         d, n = len(x), max(len(idx), 1)
-        lam, h, delta = float(o.prior), float(o.fd_step), float(o.huber)
+        lam, delta = float(o.prior), float(o.huber)
         sim_on = o.similarity > 0 and not fixed_sim
         ls = float(o.head_sim_prior) if s.has_head else 1e-4  # with a head row: the head moves first
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
         sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
         reg = np.concatenate([np.full(d, lam), lam_sim])
-        # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
-        sign = np.where(x < 0.5, 1.0, -1.0)
-        xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
-        us = np.repeat(u[None], len(xs), axis=0)
-        us[:, fi[:, 0], fi[:, 1]] = xs
-        with timed("jacobian"):
-            qs = s.pixels(us, s.solve_rows(o.face_tol)[idx])  # (D + 1, n, 2)
-            jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
-        q = qs[0]
+        # the rig-model pixels q (before the similarity) and their Jacobian (n, 2, D), reused while u moves
+        # less than `jac_reuse` (flow_jacobian)
+        keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), float(o.jac_reuse))
+        idx, goal, mats = idx[keep], goal[keep], mats[keep]
+        n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
 
         def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4)], linearised
@@ -249,7 +251,7 @@ class Method:
             sv = sim.astype(np.float64).copy()
             cur = terms(x, sv, False)[0]
             mu = 1e-4
-            for _ in range(int(o.lm_iters)):
+            for it in range(int(o.lm_iters)):
                 _, hess, grad = terms(x, sv, True)
                 improved = False
                 for _ in range(6):
@@ -262,6 +264,7 @@ class Method:
                     mu *= 4
                 if not improved or np.abs(step).max() < 1e-6:
                     break
+            count("lm_iters", it + 1)
             out = u.copy()
             out[free] = x
             return out, sv
