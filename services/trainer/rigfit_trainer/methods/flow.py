@@ -28,8 +28,10 @@ Each pass:
    cannot smile. With fewer than 20 usable rigid points S stays as it is.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
-   on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
-   IRLS iterations on it); the next render measures what the linearisation missed.
+   on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
+   Jacobian reused across passes and frames while u stays within `jac_reuse` of where it was measured:
+   methods/flow_jacobian.py; `lm_iters` IRLS iterations on it); the next render measures what the
+   linearisation missed.
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
