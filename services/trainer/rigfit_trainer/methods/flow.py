@@ -29,8 +29,8 @@ Each pass:
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
-   Jacobian reused across passes and frames while u stays within `jac_reuse` of where it was measured:
-   methods/flow_jacobian.py; `lm_iters` IRLS iterations on it); the next render measures what the
+   Jacobian, in a fit that starts away from neutral (a video's warm start), reused across passes and frames
+   while u stays within `jac_reuse` of where it was measured: methods/flow_jacobian.py; `lm_iters` IRLS iterations on it); the next render measures what the
    linearisation missed.
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
@@ -85,7 +85,7 @@ class Method:
     def __init__(self, ctx: RegContext | None = None, **options):
         self.options = FlowOptions.parse(options)
         self.ctx = ctx
-        self._jac, self._rank = JacobianCache(), None
+        self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -142,7 +142,7 @@ class Method:
             return idx, (p + f)[idx], mats
 
         rows = s.solve_rows(o.face_tol)
-        idx, goal, mats = points(rows, stable=o.jac_reuse > 0)
+        idx, goal, mats = points(rows, stable=self._reuse > 0)
         self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
         self._q = q_all[rows[idx]]  # their rig-model pixels at u (the solve's linearisation point)
         rigid = None
@@ -217,7 +217,7 @@ class Method:
         reg = np.concatenate([np.full(d, lam), lam_sim])
         # the rig-model pixels q (before the similarity) and their Jacobian (n, 2, D), reused while u moves
         # less than `jac_reuse` (flow_jacobian)
-        keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), float(o.jac_reuse))
+        keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
         idx, goal, mats = idx[keep], goal[keep], mats[keep]
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
@@ -282,6 +282,7 @@ class Method:
         u0 = start_point(space, init)
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
         min_gain = max(float(o.min_gain), float(o.warm_min_gain) if warm else 0.0)
+        self._reuse = float(o.jac_reuse) if warm else 0.0  # a cold start keeps a fresh Jacobian each pass
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
