@@ -25,7 +25,8 @@ _NULL = contextlib.nullcontext()
 
 @dataclass
 class Timings:
-    """name -> [wall s, process CPU s (all threads: torch and OpenCV use several), calls]; `add` is the one writer (under a lock)."""
+    """name -> [wall s, process CPU s (all threads: torch and OpenCV use several), calls]; `add` is the one
+    writer (under a lock)."""
 
     counters: dict[str, list[float]] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)

@@ -30,8 +30,8 @@ Each pass:
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
    Jacobian, in a fit that starts away from neutral (a video's warm start), reused across passes and frames
-   while u stays within `jac_reuse` of where it was measured: methods/flow_jacobian.py; `lm_iters` IRLS iterations on it); the next render measures what the
-   linearisation missed.
+   while u stays within `jac_reuse` of where it was measured: methods/flow_jacobian.py; `lm_iters` IRLS
+   iterations on it); the next render measures what the linearisation missed.
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than

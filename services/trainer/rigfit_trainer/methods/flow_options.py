@@ -32,7 +32,7 @@ class FlowOptions(MethodOptions):
     warm_min_gain: float = Field(0.02, ge=0)  # the same for a fit that starts away from neutral
     min_step: float = Field(1e-3, ge=0)  # a solve moving no parameter by more than this ends the fit ("converged")
     fd_step: float = Field(1e-4, gt=0)  # finite-difference step in u
-    jac_reuse: float = Field(0.15, ge=0)  # warm starts: reuse Jacobian rows measured within this max |du| (0: fresh each pass)
+    jac_reuse: float = Field(0.15, ge=0)  # warm starts: reuse the Jacobian within this max |du| (0: fresh each pass)
     max_points: WholeInt = Field(1500, ge=3)  # correspondences per solve at most (an even subsample of the valid ones)
     aperture: float = Field(1.0, ge=0)  # structure-tensor weighting of the residual (x its median trace); 0: plain
     tensor_sigma: float = Field(2.0, ge=0)  # px: structure tensor window
