@@ -29,8 +29,10 @@ Each pass:
    cannot smile. With fewer than 20 usable rigid points S stays as it is.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
-   on the rig model LINEARISED at the current u (one batched finite-difference Jacobian per pass, `lm_iters`
-   IRLS iterations on it); the next render measures what the linearisation missed.
+   on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
+   Jacobian, in a fit that starts away from neutral (a video's warm start), reused across passes and frames
+   while u stays within `jac_reuse` of where it was measured: methods/flow_jacobian.py; `lm_iters` IRLS
+   iterations on it); the next render measures what the linearisation missed.
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
    backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
    `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
@@ -72,8 +74,10 @@ from rigfit_trainer.imaging import affine_loss, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
+from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
+from rigfit_trainer.timing import count, timed
 
 CHANNEL_KEEP_START = 0.15  # keep_start's default on a control rig's channel model
 
@@ -86,6 +90,7 @@ class Method:
     def __init__(self, ctx: RegContext | None = None, **options):
         self.options = FlowOptions.parse(options)
         self.ctx = ctx
+        self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -103,11 +108,12 @@ class Method:
         px_all = apply_similarity(sim, q_all, s.centre)
         vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o.vis_cell),
                           o.vis_depth * s.face_height)
-        a = normalised_gray(view, o.blur)
-        b = normalised_gray(target, o.blur)
-        dis = cv2.DISOpticalFlow_create(o.preset)
-        fwd = dis.calc(a, b, None)
-        bwd = dis.calc(b, a, None) if o.fb_tol else None
+        with timed("flow"):
+            a = normalised_gray(view, o.blur)
+            b = normalised_gray(target, o.blur)
+            dis = cv2.DISOpticalFlow_create(o.preset)
+            fwd = dis.calc(a, b, None)
+            bwd = dis.calc(b, a, None) if o.fb_tol else None
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
         # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
@@ -115,7 +121,7 @@ class Method:
         sig = float(o.tensor_sigma)
         tensor = np.dstack([cv2.GaussianBlur(t, (0, 0), sig) for t in (ix * ix, ix * iy, iy * iy)])
 
-        def points(rows: np.ndarray):  # (indices into rows, goals, M) of the usable points among rows
+        def points(rows: np.ndarray, stable: bool = False):  # (indices into rows, goals, M) of the usable points
             p = px_all[rows]
             f = sample_field(fwd, p)
             ok = vis_all[rows] & np.isfinite(f).all(axis=1)
@@ -127,7 +133,11 @@ class Method:
             tr = t[:, 0] + t[:, 2]
             ok &= tr > 1e-12
             idx = np.flatnonzero(ok)
-            if len(idx) > o.max_points:
+            if stable:  # the Jacobian cache's rows (flow_jacobian)
+                if self._rank is None or len(self._rank) != len(rows):
+                    self._rank = bit_reversed_rank(len(rows))
+                idx = stable_subsample(idx, int(o.max_points), self._rank)
+            elif len(idx) > o.max_points:
                 idx = idx[np.linspace(0, len(idx) - 1, int(o.max_points)).round().astype(np.int64)]
             if o.aperture and len(idx):
                 c = float(np.median(tr[idx])) * float(o.aperture)
@@ -137,8 +147,9 @@ class Method:
             return idx, (p + f)[idx], mats
 
         rows = s.solve_rows(o.face_tol)
-        idx, goal, mats = points(rows)
+        idx, goal, mats = points(rows, stable=self._reuse > 0)
         self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
+        self._q = q_all[rows[idx]]  # their rig-model pixels at u (the solve's linearisation point)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
         if o.similarity > 0 and len(anchor):
@@ -200,24 +211,20 @@ class Method:
         rest). Returns (new u, new similarity)."""
         o = self.options
         free = s.space.free
-        fi = np.argwhere(free)
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
         d, n = len(x), max(len(idx), 1)
-        lam, h, delta = float(o.prior), float(o.fd_step), float(o.huber)
+        lam, delta = float(o.prior), float(o.huber)
         sim_on = o.similarity > 0 and not fixed_sim
         ls = float(o.head_sim_prior) if s.has_head else 1e-4  # with a head row: the head moves first
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
         sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
         reg = np.concatenate([np.full(d, lam), lam_sim])
-        # the Jacobian of the rig-model pixels q (before the similarity), one-sided differences into the box
-        sign = np.where(x < 0.5, 1.0, -1.0)
-        xs = np.vstack([x[None], x[None] + np.diag(sign * h)])
-        us = np.repeat(u[None], len(xs), axis=0)
-        us[:, fi[:, 0], fi[:, 1]] = xs
-        qs = s.pixels(us, s.solve_rows(o.face_tol)[idx])  # (D + 1, n, 2)
-        jq = ((qs[1:] - qs[0][None]) / (sign * h)[:, None, None]).transpose(1, 2, 0)  # (n, 2, D)
-        q = qs[0]
+        # the rig-model pixels q (before the similarity) and their Jacobian (n, 2, D), reused while u moves
+        # less than `jac_reuse` (flow_jacobian)
+        keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
+        idx, goal, mats = idx[keep], goal[keep], mats[keep]
+        n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
 
         def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4)], linearised
@@ -247,25 +254,27 @@ class Method:
             grad = np.einsum("nad,na->d", mj, res) / n + reg * dz
             return total, hess, grad
 
-        sv = sim.astype(np.float64).copy()
-        cur = terms(x, sv, False)[0]
-        mu = 1e-4
-        for _ in range(int(o.lm_iters)):
-            _, hess, grad = terms(x, sv, True)
-            improved = False
-            for _ in range(6):
-                step = -np.linalg.solve(hess + mu * np.diag(np.diag(hess) + 1e-9), grad)
-                xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
-                cn = terms(xn, sn, False)[0]
-                if cn < cur:
-                    x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
+        with timed("solve"):
+            sv = sim.astype(np.float64).copy()
+            cur = terms(x, sv, False)[0]
+            mu = 1e-4
+            for it in range(int(o.lm_iters)):
+                _, hess, grad = terms(x, sv, True)
+                improved = False
+                for _ in range(6):
+                    step = -np.linalg.solve(hess + mu * np.diag(np.diag(hess) + 1e-9), grad)
+                    xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
+                    cn = terms(xn, sn, False)[0]
+                    if cn < cur:
+                        x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
+                        break
+                    mu *= 4
+                if not improved or np.abs(step).max() < 1e-6:
                     break
-                mu *= 4
-            if not improved or np.abs(step).max() < 1e-6:
-                break
-        out = u.copy()
-        out[free] = x
-        return out, sv
+            count("lm_iters", it + 1)
+            out = u.copy()
+            out[free] = x
+            return out, sv
 
     # -- the fit -------------------------------------------------------------------------------------------
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
@@ -278,6 +287,7 @@ class Method:
         u0 = start_point(space, init)
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
         min_gain = max(float(o.min_gain), float(o.warm_min_gain) if warm else 0.0)
+        self._reuse = float(o.jac_reuse) if warm else 0.0  # a cold start keeps a fresh Jacobian each pass
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
@@ -288,8 +298,9 @@ class Method:
             if not start_img:
                 start_img.append(img)
             tracker.iterations += 1
-            view = s.warp(img, sim)
-            loss = pixel_loss(prepare(view), goal)
+            with timed("loss"):
+                view = s.warp(img, sim)
+                loss = pixel_loss(prepare(view), goal)
             tracker.offer(u, loss, view)
             if loss < best["loss"]:  # the similarity of the best fit goes with it
                 best["loss"], self.similarity = loss, sim
@@ -343,7 +354,8 @@ class Method:
             if (why := tracker.exhausted()) is not None:
                 return why, aligned
             if pending is None:
-                (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
+                with timed("correspond"):  # includes "flow"
+                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
                 if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
                     aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
