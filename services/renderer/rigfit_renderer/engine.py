@@ -93,10 +93,28 @@ class BlenderEngine:
         return reg
 
     def _offscreen(self) -> OffscreenView:
-        """An offscreen view of the loaded scene (the GPU module works after one Workbench render)."""
+        """An offscreen view of the loaded scene (the GPU module works after one Workbench render), its back
+        faces culled where neither neutral nor every control at either end of its search space shows them."""
         self.apply(Pose())
         render_path.render_rgb(bpy.context.scene)
-        return OffscreenView(bpy.context.scene, self.registration.render, lean=self.lean)
+        view = OffscreenView(bpy.context.scene, self.registration.render, lean=self.lean)
+        view.choose_culling([lambda p=p: self.apply(p) for p in (*self._extreme_poses(), Pose())])
+        return view
+
+    def _extreme_poses(self) -> list[Pose]:
+        """Every control at the upper ends of its search space; every control at the lower ends."""
+        out = []
+        for end in (1, 0):
+            bones = {}
+            for c in self.registration.facial_controls:
+                loc0, rot0, _ = self._neutral[c.name]
+                space = c.search_space
+                delta = [r[end] for r in space.location]
+                euler = mathutils.Euler([math.radians(r[end]) for r in space.rotation_euler_deg], "XYZ")
+                bones[c.name] = {"location": tuple(loc0[i] + delta[i] for i in range(3)),
+                                 "rotation_quaternion": tuple(rot0 @ euler.to_quaternion())}
+            out.append(Pose.model_validate({"bones": bones}))
+        return out
 
     def compare_offscreen(self) -> tuple[ImageCheck, np.ndarray, np.ndarray] | None:
         """Both paths' neutral frames and how far apart they are, leaving the offscreen path on; None (and

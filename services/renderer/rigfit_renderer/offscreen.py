@@ -55,6 +55,7 @@ class _Mesh:
     loop_vert: np.ndarray  # (L,) int: vertex of each drawn corner
     static: object  # gpu.types.GPUVertBuf of col, uv (filled once); pos, nor get a new buffer per draw
     parts: list[_Part]
+    cull_back: bool = False  # back faces not drawn (OffscreenView._choose_culling)
 
 
 def _format(*attrs: tuple[str, int]) -> gpu.types.GPUVertFormat:
@@ -249,6 +250,23 @@ class OffscreenView:
         arrays = {"light_dir": dirs, "light_diffuse": diff, "light_specular": spec, "ambient": ambient}
         return {k: gpu.types.Buffer("FLOAT", v.size, v.ravel().tolist()) for k, v in arrays.items()}
 
+    def choose_culling(self, poses: list) -> None:
+        """Per mesh, cull back faces where that changes no pixel of any frame of `poses` (callables that pose
+        the scene; the last one should leave it neutral): closed surfaces give the rasteriser less to do, and
+        Workbench culls nothing, so surfaces seen from behind keep both sides."""
+        references = []
+        for pose in poses:
+            pose()
+            references.append(self.draw())
+        for m in self.meshes:
+            m.cull_back = True
+            for pose, reference in zip(poses, references):
+                pose()
+                if not np.array_equal(self.draw(), reference):
+                    m.cull_back = False
+                    break
+        poses[-1]()
+
     # -- drawing ----------------------------------------------------------------------------
     def _batches(self, depsgraph) -> list[tuple[_Part, object]]:
         """(part, batch) in draw order (opaque first): each mesh's evaluated corner positions and normals
@@ -272,7 +290,7 @@ class OffscreenView:
             for part in m.parts:
                 batch = gpu.types.GPUBatch(type="TRIS", buf=dynamic, elem=part.ibo)
                 batch.vertbuf_add(m.static)
-                out.append((part, batch))
+                out.append((part, batch, m.cull_back))
         return sorted(out, key=lambda pb: pb[0].alpha < 1.0)
 
     def draw(self) -> np.ndarray:
@@ -288,7 +306,6 @@ class OffscreenView:
             fb.clear(color=(*self.render.background, 1.0), depth=1.0)
             gpu.state.depth_test_set("LESS_EQUAL")
             gpu.state.depth_mask_set(True)
-            gpu.state.face_culling_set("NONE")
             shader.bind()
             shader.uniform_float("view", view)
             shader.uniform_float("proj", proj)
@@ -297,7 +314,8 @@ class OffscreenView:
             shader.uniform_int("specular", int(self.render.specular))
             for name, values in self._lights.items():
                 shader.uniform_vector_float(shader.uniform_from_name(name), values, 4, len(values) // 4)
-            for part, batch in batches:
+            for part, batch, cull_back in batches:
+                gpu.state.face_culling_set("BACK" if cull_back else "NONE")
                 if part.alpha < 1.0:
                     gpu.state.depth_mask_set(False)
                     gpu.state.blend_set("ALPHA")
@@ -310,6 +328,7 @@ class OffscreenView:
                 batch.draw(shader)
             buf = fb.read_color(0, 0, self.width, self.height, 3, 0, "FLOAT")
             gpu.state.blend_set("NONE")
+            gpu.state.face_culling_set("NONE")
             gpu.state.depth_test_set("NONE")
             gpu.state.depth_mask_set(False)
         buf.dimensions = self.width * self.height * 3  # the Buffer reports Fortran strides: flatten first
