@@ -6,9 +6,9 @@ returns (H, W, 3) uint8 RGB, pixel (0, 0) top-left: the same convention as `rend
 
 Shading reproduces Workbench's studio lighting (the scene's studio light, view-space lights, specular on or
 off, flat or smooth normals from the evaluated mesh, the "Standard" view transform) for the colour types
-rigfit registers (MATERIAL, TEXTURE, VERTEX). Workbench stays the reference: `bench/render.py --compare`
-reports the mean absolute pixel difference per rig (docs/speed.md). Raises OffscreenUnavailable where the
-GPU module cannot draw (the caller falls back to Workbench).
+rigfit registers (MATERIAL, TEXTURE, VERTEX). Workbench stays the reference: registration compares the two
+neutral frames (image_path.py) and `bench/render.py` the posed ones (docs/render_path.md). Raises
+OffscreenUnavailable where the GPU module cannot draw (the caller falls back to Workbench).
 """
 
 from __future__ import annotations
@@ -48,14 +48,14 @@ class _Part:
 
 @dataclass
 class _Mesh:
-    """One render-visible mesh object: a vertex buffer of its corners, refilled with positions and normals."""
+    """One render-visible mesh object: the corners it draws and their static vertex buffer."""
 
     obj: str
     loops: np.ndarray  # (L,) int: the mesh's corners drawn (those of triangles near the frame)
     loop_vert: np.ndarray  # (L,) int: vertex of each drawn corner
     static: object  # gpu.types.GPUVertBuf of col, uv (filled once); pos, nor get a new buffer per draw
     parts: list[_Part]
-    cull_back: bool = False  # back faces not drawn (OffscreenView._choose_culling)
+    cull_back: bool = False  # back faces not drawn (OffscreenView.choose_culling)
 
 
 def _format(*attrs: tuple[str, int]) -> gpu.types.GPUVertFormat:
