@@ -140,7 +140,8 @@ def engine_main(reg_dir: str, n: int, seed: int, out: str) -> None:
     for f in (bmp, rp._scratch("bmp")):
         Path(f).unlink(missing_ok=True)
     Path(out).write_text(json.dumps({
-        "renders_per_s": n / wall, "cpu_ms_per_render": 1000 * cpu / n, "p50_ms": pct(times, 50), "p95_ms": pct(times, 95), "rss_mib": rss / 2**20,
+        "renders_per_s": n / wall, "cpu_ms_per_render": 1000 * cpu / n, "p50_ms": pct(times, 50),
+        "p95_ms": pct(times, 95), "rss_mib": rss / 2**20,
         "load_s": load_s, "vertices": sum(len(o.data.vertices) for o in scene.objects if o.type == "MESH"),
         "bones": len(arm.pose.bones), "neutral": neutral, "engine": reg.render.engine,
         "posed_mad_vs_workbench": round(float(np.mean(mads)), 3) if mads else None,
@@ -277,7 +278,8 @@ def bench_rig(name: str, args, tmp: Path, renderer: str) -> list[dict]:
               120 + 2 * args.n, log)
     ip = json.loads(res.read_text())
     zq = zmq_bench(reg_dir, regj, ip.pop("neutral"), args.n, args.batch, seed + 1, log)
-    common = {"rig": name, "renderer": renderer, "engine": ip.pop("engine"), "n": args.n, "controls": len(regj["facial_controls"]), "vertices": ip["vertices"],
+    common = {"rig": name, "renderer": renderer, "engine": ip.pop("engine"), "n": args.n,
+              "controls": len(regj["facial_controls"]), "vertices": ip["vertices"],
               "bones": ip["bones"], "shape_keys": len(regj["shape_keys"]), "resolution": RESOLUTION,
               "register_s": round(register_s, 2), "seed": seed, "cpus": os.cpu_count(), "host": platform.node(),
               "loadavg_1m": round(os.getloadavg()[0], 2), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
@@ -301,7 +303,8 @@ def fmt(row: dict) -> str:
     else:
         notes = (f"batch {row['batch']}; {row['overhead_ms_per_render']:+.1f} ms/render vs in-process p50; "
                  f"{'clean stop' if row['clean_stop'] else 'UNCLEAN STOP'}")
-    return (f"| {row['rig']} | {row.get('engine', '-')} | {row['path']} | {f('renders_per_s')} | {f('p50_ms')} | {f('p95_ms')} | "
+    return (f"| {row['rig']} | {row.get('engine', '-')} | {row['path']} | {f('renders_per_s')} | {f('p50_ms')} | "
+            f"{f('p95_ms')} | "
             f"{f('batch_p50_ms')} | {f('batch_p95_ms')} | {f('rss_mib', '.0f')} | {row['controls']} | "
             f"{row['vertices']} | {notes} |")
 

@@ -15,7 +15,8 @@ from rigfit_renderer import render as workbench
 from rigfit_renderer.engine import BlenderEngine
 
 folder, seed = Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 0
-engine = BlenderEngine()
+mode = sys.argv[3] if len(sys.argv) > 3 else "plain"  # plain | lean (as a render worker) | broken_draw
+engine = BlenderEngine(lean=mode == "lean")
 reg = engine.load(folder)
 rng = np.random.default_rng(seed)
 
@@ -36,6 +37,13 @@ def both(pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     return drawn, workbench.render_rgb(bpy.context.scene).astype(np.int16)
 
 
+if mode == "broken_draw":  # the first draw works, every later one raises: Workbench from then on
+    engine.render_pose(Pose())
+
+    def broken():
+        raise RuntimeError("simulated GPU failure")
+
+    engine._view.draw = broken
 neutral_png = cv2.imread(str(folder / "neutral.png"))[:, :, ::-1].astype(np.int16)
 d0, w0 = both(Pose())
 rows = []

@@ -15,18 +15,20 @@ from conftest import rigfit_cli, run_python, subprocess_env
 HERE = Path(__file__).parent
 
 
-def _compare(folder: Path, seed: int = 0) -> dict:
-    proc = run_python([str(HERE / "offscreen_script.py"), str(folder), str(seed)], timeout=300)
+def _compare(folder: Path, seed: int = 0, mode: str = "plain") -> dict:
+    proc = run_python([str(HERE / "offscreen_script.py"), str(folder), str(seed), mode], timeout=300)
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("rig", ["sample", "kaiju"])  # colour from the skin pattern; from an image texture
-def test_registration_takes_the_offscreen_path_and_its_frames_agree_with_workbench(registered, rig):
+@pytest.mark.parametrize("rig,mode", [("sample", "plain"), ("kaiju", "plain"), ("sample", "lean")])
+def test_registration_takes_the_offscreen_path_and_its_frames_agree_with_workbench(registered, rig, mode):
+    """Colour from the skin pattern (sample) and from an image texture (kaiju); lean: as a render worker
+    draws (out-of-frame meshes hidden from the viewport depsgraph)."""
     folder = registered(rig)
     render = json.loads((folder / "registration.json").read_text())["render"]
     assert render["engine"] == "RIGFIT_OFFSCREEN", render
     assert render["offscreen_check"]["mad"] <= 1.5 and render["offscreen_check"]["share_over_16"] <= 0.01
-    res = _compare(folder)
+    res = _compare(folder, mode=mode)
     assert res["offscreen_on"] and res["neutral_png_is_engine_frame"], res
     assert res["neutral_mad"] <= 1.5
     for row in res["posed"]:
@@ -63,3 +65,9 @@ def test_bad_renderer_is_one_line(sample_rig_blend, tmp_path):
                            "--renderer", "vulkan"], capture_output=True, text=True, timeout=60, env=subprocess_env())
     assert proc.returncode != 0 and "--renderer" in proc.stderr and "Traceback" not in proc.stderr
 
+
+
+def test_a_failed_draw_falls_back_to_workbench(registered):
+    res = _compare(registered("sample"), mode="broken_draw")
+    assert res["engine"] == "RIGFIT_OFFSCREEN" and not res["offscreen_on"], res
+    assert res["neutral_mad"] == 0.0 and all(r["mad"] == 0.0 for r in res["posed"]), res

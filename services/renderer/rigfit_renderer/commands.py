@@ -122,7 +122,8 @@ def serve(connect: str, *, heartbeat_s: float = 1.0, cache_dir: str | None = Non
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     security = client_security(curve_dir, "worker") if curve_dir else None
-    worker = Worker(connect, BlenderEngine(lean=True), heartbeat_s=heartbeat_s, cache=RigCache(cache_dir), security=security)
+    worker = Worker(connect, BlenderEngine(lean=True), heartbeat_s=heartbeat_s, cache=RigCache(cache_dir),
+                    security=security)
     log.info("render worker pid %d connecting to %s", os.getpid(), connect)
     try:
         worker.run(stop_event=stop)

@@ -24,7 +24,7 @@ from rigfit_proto.registration import OFFSCREEN, ImageCheck, Registration
 from . import render as render_path
 from .errors import RenderError
 from .importer import disable_scripts
-from .offscreen import OffscreenUnavailable, OffscreenView
+from .offscreen import OffscreenView
 
 log = logging.getLogger("rigfit.renderer")
 
@@ -46,6 +46,7 @@ class BlenderEngine:
         self._touched_keys: set[str] = set()
         self._rig_id: str | None = None
         self._view: OffscreenView | None = None
+        self._pending = False  # a RIGFIT_OFFSCREEN registration whose view is not made yet
 
     # -- rigs -------------------------------------------------------------------------------
     def current(self) -> str | None:
@@ -63,6 +64,7 @@ class BlenderEngine:
             reg = Registration.load(folder)
         except Exception as e:  # noqa: BLE001 - any unreadable JSON is the same user problem
             raise RenderError("rig_load_failed", f"{folder}/registration.json is unreadable: {e}".splitlines()[0]) from None
+        self.registration, self._rig_id, self._view, self._pending = None, None, None, False
         disable_scripts()
         try:
             bpy.ops.wm.open_mainfile(filepath=str(scene_file), load_ui=False, use_scripts=False)
@@ -84,25 +86,28 @@ class BlenderEngine:
                 self._keys[f"{sk.mesh}/{sk.name}"] = (kb, kb.value)
         self._touched, self._touched_keys = set(), set()
         self.registration, self.folder, self._rig_id = reg, folder, None
-        self._view = None
-        if reg.render.engine == OFFSCREEN:
-            try:
-                self._view = self._offscreen()
-            except OffscreenUnavailable as e:
-                log.warning("offscreen drawing unavailable (%s): rendering with Workbench", e)
+        self._pending = reg.render.engine == OFFSCREEN  # the view is made at the first render
         return reg
 
-    def _offscreen(self) -> OffscreenView:
+    def _offscreen(self) -> OffscreenView | None:
         """An offscreen view of the loaded scene (the GPU module works after one Workbench render), its back
-        faces culled where neither neutral nor every control at either end of its search space shows them."""
-        self.apply(Pose())
-        render_path.render_rgb(bpy.context.scene)
-        view = OffscreenView(bpy.context.scene, self.registration.render, lean=self.lean)
-        view.choose_culling([lambda p=p: self.apply(p) for p in (*self._extreme_poses(), Pose())])
-        return view
+        faces culled where neither neutral nor the two extreme poses show them; None where it cannot draw
+        (a warning; the scene is left neutral either way)."""
+        try:
+            self.apply(Pose())
+            render_path.render_rgb(bpy.context.scene)
+            view = OffscreenView(bpy.context.scene, self.registration.render, lean=self.lean)
+            view.choose_culling([lambda p=p: self.apply(p) for p in (*self._extreme_poses(), Pose())])
+            return view
+        except Exception as e:  # noqa: BLE001 - any GPU or scene failure means: render with Workbench
+            log.warning("offscreen drawing unavailable (%s): rendering with Workbench",
+                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+            return None
+        finally:
+            self.apply(Pose())
 
     def _extreme_poses(self) -> list[Pose]:
-        """Every control at the upper ends of its search space; every control at the lower ends."""
+        """Two poses: every control at the upper ends of its search space at once; all at the lower ends."""
         out = []
         for end in (1, 0):
             bones = {}
@@ -119,20 +124,20 @@ class BlenderEngine:
     def compare_offscreen(self) -> tuple[ImageCheck, np.ndarray, np.ndarray] | None:
         """Both paths' neutral frames and how far apart they are, leaving the offscreen path on; None (and
         Workbench on) where it cannot draw. For registration, which decides the path."""
-        try:
-            view = self._offscreen()
-            reference = render_path.render_rgb(bpy.context.scene)
-            drawn = view.draw()
-        except OffscreenUnavailable as e:
-            log.warning("offscreen drawing unavailable (%s): rendering with Workbench", e)
+        self._pending, self._view = False, self._offscreen()
+        if self._view is None:
+            return None
+        reference = render_path.render_rgb(bpy.context.scene)
+        drawn = self._draw()
+        if drawn is None:
             return None
         diff = np.abs(drawn.astype(np.int16) - reference.astype(np.int16))
-        self._view = view
         return (ImageCheck(mad=round(float(diff.mean()), 4), max=int(diff.max()),
                            share_over_16=round(float((diff.max(axis=2) > 16).mean()), 6)), reference, drawn)
 
     def use_workbench(self) -> None:
         """Render with Workbench from now on (until the next load)."""
+        self._pending = False
         self._view = None
 
     # -- poses ------------------------------------------------------------------------------
@@ -176,10 +181,22 @@ class BlenderEngine:
         """(H, W, 3) uint8 RGB of one pose."""
         if self.registration is None:
             raise RenderError("rig_not_found", "no rig loaded")
+        if self._pending:
+            self._pending, self._view = False, self._offscreen()
         self.apply(pose)
-        if self._view is not None:
+        drawn = self._draw() if self._view is not None else None
+        return drawn if drawn is not None else render_path.render_rgb(bpy.context.scene)
+
+    def _draw(self) -> np.ndarray | None:
+        """The offscreen frame of the scene as posed; None after a failed draw (a warning; Workbench from
+        then on)."""
+        try:
             return self._view.draw()
-        return render_path.render_rgb(bpy.context.scene)
+        except Exception as e:  # noqa: BLE001 - a draw that fails once is not trusted again
+            log.warning("offscreen draw failed (%s): rendering with Workbench",
+                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+            self._view = None
+            return None
 
     def render(self, folder: Path, rig_id: str, poses: list[Pose], tick=None) -> list[np.ndarray]:
         """Worker entry point: load `folder` unless `rig_id` is current, then render every pose in order.

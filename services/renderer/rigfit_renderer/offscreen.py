@@ -55,6 +55,8 @@ class _Mesh:
     loop_vert: np.ndarray  # (L,) int: vertex of each drawn corner
     static: object  # gpu.types.GPUVertBuf of col, uv (filled once); pos, nor get a new buffer per draw
     parts: list[_Part]
+    topology: tuple[int, int] = (0, 0)  # (vertices, corners) of the evaluated mesh it was made from
+    closed: bool = False  # every edge shared by exactly two faces: its back faces are never seen from outside
     cull_back: bool = False  # back faces not drawn (OffscreenView.choose_culling)
 
 
@@ -66,13 +68,28 @@ def _format(*attrs: tuple[str, int]) -> gpu.types.GPUVertFormat:
     return fmt
 
 
-def _near_frame(co: np.ndarray, world: np.ndarray, to_clip: np.ndarray) -> np.ndarray:
-    """(N,) bool: vertices (object space) within the frame widened by FRAME_MARGIN on every side."""
-    clip = (np.c_[co, np.ones(len(co))] @ (to_clip @ world).T)
+def _ndc(co: np.ndarray, world: np.ndarray, to_clip: np.ndarray) -> np.ndarray:
+    """(N, 3) normalised device x, y and clip w of vertices given in object space."""
+    clip = np.c_[co, np.ones(len(co))] @ (to_clip @ world).T
     w = np.maximum(np.abs(clip[:, 3]), 1e-12)
-    ndc = clip[:, :3] / w[:, None]
+    return np.c_[clip[:, :2] / w[:, None], clip[:, 3]]
+
+
+def _near_frame(tri: np.ndarray) -> np.ndarray:
+    """(T,) bool: triangles ((T, 3 corners, [x, y, w]) in device coordinates) whose bounding box meets the
+    frame widened by FRAME_MARGIN on every side, with some corner in front of the camera."""
     bound = 1.0 + 2.0 * FRAME_MARGIN
-    return (np.abs(ndc[:, 0]) <= bound) & (np.abs(ndc[:, 1]) <= bound) & (clip[:, 3] > 0)
+    lo, hi = tri[:, :, :2].min(axis=1), tri[:, :, :2].max(axis=1)
+    return (lo <= bound).all(axis=1) & (hi >= -bound).all(axis=1) & (tri[:, :, 2] > 0).any(axis=1)
+
+
+def _closed(mesh: bpy.types.Mesh) -> bool:
+    """Every edge of the mesh is used by exactly two faces (a closed surface)."""
+    if len(mesh.edges) == 0 or len(mesh.polygons) == 0:
+        return False
+    edge_of_loop = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("edge_index", edge_of_loop)
+    return bool((np.bincount(edge_of_loop, minlength=len(mesh.edges)) == 2).all())
 
 
 def _render_visible(obj: bpy.types.Object, view_layer: bpy.types.ViewLayer) -> bool:
@@ -186,8 +203,8 @@ class OffscreenView:
         mesh.loops.foreach_get("vertex_index", all_loop_vert)
         co = np.empty(nv * 3, np.float32)
         mesh.vertices.foreach_get("co", co)
-        near = _near_frame(co.reshape(nv, 3), np.array(evaluated.matrix_world, np.float64), to_clip)
-        keep = near[all_loop_vert[tri_loops]].reshape(-1, 3).any(axis=1)
+        keep = _near_frame(_ndc(co.reshape(nv, 3), np.array(evaluated.matrix_world, np.float64), to_clip)
+                           [all_loop_vert[tri_loops]].reshape(-1, 3, 3))
         if not keep.any():
             return None
         tri_loops, mat_index = tri_loops.reshape(-1, 3)[keep], mat_index[keep]
@@ -204,7 +221,7 @@ class OffscreenView:
         surfaces = []
         slots = obj.material_slots
         for slot in np.unique(mat_index):
-            mat = slots[slot].material if slot < len(slots) else None
+            mat = slots[min(int(slot), len(slots) - 1)].material if len(slots) else None
             corners = tri_loops[mat_index == slot]
             texture, base = self._colour_source(mat)
             colour[corners.ravel()] = base if attr is None else attr[corners.ravel()]
@@ -218,7 +235,8 @@ class OffscreenView:
             ibo = gpu.types.GPUIndexBuf(type="TRIS", seq=corners.astype(np.int32))
             parts.append(_Part(ibo=ibo, texture=texture,
                                **_surface(mat if self.render.color_type in ("MATERIAL", "TEXTURE") else None)))
-        return _Mesh(obj=obj.name, loops=loops, loop_vert=all_loop_vert[loops], static=static, parts=parts)
+        return _Mesh(obj=obj.name, loops=loops, loop_vert=all_loop_vert[loops], static=static, parts=parts,
+                     topology=(nv, len(all_loop_vert)), closed=_closed(mesh))
 
     def _colour_source(self, mat) -> tuple[object, np.ndarray]:
         """(texture or None, linear base colour) of a material under the registered colour type."""
@@ -251,14 +269,16 @@ class OffscreenView:
         return {k: gpu.types.Buffer("FLOAT", v.size, v.ravel().tolist()) for k, v in arrays.items()}
 
     def choose_culling(self, poses: list) -> None:
-        """Per mesh, cull back faces where that changes no pixel of any frame of `poses` (callables that pose
-        the scene; the last one should leave it neutral): closed surfaces give the rasteriser less to do, and
-        Workbench culls nothing, so surfaces seen from behind keep both sides."""
+        """Cull back faces of the closed meshes (from outside, a closed surface shows only its front) where
+        that changes no pixel of any frame of `poses` (callables that pose the scene; the last one should
+        leave it neutral): a check of the winding. Open meshes keep both sides, as Workbench draws them."""
         references = []
         for pose in poses:
             pose()
             references.append(self.draw())
         for m in self.meshes:
+            if not m.closed:
+                continue
             m.cull_back = True
             for pose, reference in zip(poses, references):
                 pose()
@@ -268,14 +288,17 @@ class OffscreenView:
         poses[-1]()
 
     # -- drawing ----------------------------------------------------------------------------
-    def _batches(self, depsgraph) -> list[tuple[_Part, object]]:
-        """(part, batch) in draw order (opaque first): each mesh's evaluated corner positions and normals
-        (world space) in a new vertex buffer beside its static one."""
+    def _batches(self, depsgraph) -> list[tuple[_Part, object, bool]]:
+        """(part, batch, cull back faces) in draw order (opaque first): each mesh's evaluated corner
+        positions and normals (world space) in a new vertex buffer beside its static one. A mesh whose
+        topology changed since the view was made raises RuntimeError (the caller renders with Workbench)."""
         out = []
         for m in self.meshes:
             obj = self.scene.objects[m.obj].evaluated_get(depsgraph)
             mesh = obj.data
             nv, nl = len(mesh.vertices), len(mesh.loops)
+            if (nv, nl) != m.topology:
+                raise RuntimeError(f"mesh {m.obj!r} changed topology under the pose")
             co = np.empty(nv * 3, np.float32)
             mesh.vertices.foreach_get("co", co)
             nor = np.empty(nl * 3, np.float32)
@@ -302,38 +325,43 @@ class OffscreenView:
         batches = self._batches(depsgraph)
         shader = self.shader
         with self.offscreen.bind():
-            fb = gpu.state.active_framebuffer_get()
-            fb.clear(color=(*self.render.background, 1.0), depth=1.0)
-            gpu.state.depth_test_set("LESS_EQUAL")
-            gpu.state.depth_mask_set(True)
-            shader.bind()
-            shader.uniform_float("view", view)
-            shader.uniform_float("proj", proj)
-            shader.uniform_int("ortho", int(cam.data.type == "ORTHO"))
-            shader.uniform_int("flat_light", int(self.render.light == "FLAT"))
-            shader.uniform_int("specular", int(self.render.specular))
-            for name, values in self._lights.items():
-                shader.uniform_vector_float(shader.uniform_from_name(name), values, 4, len(values) // 4)
-            for part, batch, cull_back in batches:
-                gpu.state.face_culling_set("BACK" if cull_back else "NONE")
-                if part.alpha < 1.0:
-                    gpu.state.depth_mask_set(False)
-                    gpu.state.blend_set("ALPHA")
-                shader.uniform_float("roughness", part.roughness)
-                shader.uniform_float("metallic", part.metallic)
-                shader.uniform_float("alpha", part.alpha)
-                shader.uniform_int("use_texture", int(part.texture is not None))
-                if part.texture is not None:
-                    shader.uniform_sampler("image", part.texture)
-                batch.draw(shader)
-            buf = fb.read_color(0, 0, self.width, self.height, 3, 0, "FLOAT")
-            gpu.state.blend_set("NONE")
-            gpu.state.face_culling_set("NONE")
-            gpu.state.depth_test_set("NONE")
-            gpu.state.depth_mask_set(False)
+            try:
+                fb = gpu.state.active_framebuffer_get()
+                fb.clear(color=(*self.render.background, 1.0), depth=1.0)
+                gpu.state.depth_test_set("LESS_EQUAL")
+                gpu.state.depth_mask_set(True)
+                self._uniforms(shader, cam, view, proj)
+                for part, batch, cull_back in batches:
+                    gpu.state.face_culling_set("BACK" if cull_back else "NONE")
+                    if part.alpha < 1.0:
+                        gpu.state.depth_mask_set(False)
+                        gpu.state.blend_set("ALPHA")
+                    shader.uniform_float("roughness", part.roughness)
+                    shader.uniform_float("metallic", part.metallic)
+                    shader.uniform_float("alpha", part.alpha)
+                    shader.uniform_int("use_texture", int(part.texture is not None))
+                    if part.texture is not None:
+                        shader.uniform_sampler("image", part.texture)
+                    batch.draw(shader)
+                buf = fb.read_color(0, 0, self.width, self.height, 3, 0, "FLOAT")
+            finally:  # the GPU module's state is global: leave it as Blender expects
+                gpu.state.blend_set("NONE")
+                gpu.state.face_culling_set("NONE")
+                gpu.state.depth_test_set("NONE")
+                gpu.state.depth_mask_set(False)
         buf.dimensions = self.width * self.height * 3  # the Buffer reports Fortran strides: flatten first
         linear = np.asarray(buf, np.float32).reshape(self.height, self.width, 3)[::-1]
         return self._encode(linear)
+
+    def _uniforms(self, shader, cam, view, proj) -> None:
+        shader.bind()
+        shader.uniform_float("view", view)
+        shader.uniform_float("proj", proj)
+        shader.uniform_int("ortho", int(cam.data.type == "ORTHO"))
+        shader.uniform_int("flat_light", int(self.render.light == "FLAT"))
+        shader.uniform_int("specular", int(self.render.specular))
+        for name, values in self._lights.items():
+            shader.uniform_vector_float(shader.uniform_from_name(name), values, 4, len(values) // 4)
 
     def _encode(self, linear: np.ndarray) -> np.ndarray:
         """(H, W, 3) linear float -> uint8 display values of the view transform, through a lookup table."""
