@@ -18,6 +18,7 @@ import bpy
 import mathutils
 import numpy as np
 
+from rigfit_proto.errors import untraced
 from rigfit_proto.pose import Pose
 from rigfit_proto.registration import OFFSCREEN, ImageCheck, Registration
 
@@ -25,6 +26,7 @@ from . import render as render_path
 from .errors import RenderError
 from .importer import disable_scripts
 from .offscreen import OffscreenView
+from .rig_model_export import channels_at
 
 log = logging.getLogger("rigfit.renderer")
 
@@ -101,7 +103,7 @@ class BlenderEngine:
             return view
         except Exception as e:  # noqa: BLE001 - any GPU or scene failure means: render with Workbench
             log.warning("offscreen drawing unavailable (%s): rendering with Workbench",
-                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+                        untraced(str(e)) or type(e).__name__)
             return None
         finally:
             self.apply(Pose())
@@ -112,17 +114,14 @@ class BlenderEngine:
         for end in (1, 0):
             bones = {}
             for c in self.registration.facial_controls:
-                loc0, rot0, _ = self._neutral[c.name]
-                space = c.search_space
-                delta = [r[end] for r in space.location]
-                euler = mathutils.Euler([math.radians(r[end]) for r in space.rotation_euler_deg], "XYZ")
-                bones[c.name] = {"location": tuple(loc0[i] + delta[i] for i in range(3)),
-                                 "rotation_quaternion": tuple(rot0 @ euler.to_quaternion())}
+                loc, q = channels_at(c, np.array([r[end] for r in (*c.search_space.location,
+                                                                   *c.search_space.rotation_euler_deg)]))
+                bones[c.name] = {"location": tuple(loc), "rotation_quaternion": tuple(q)}
             out.append(Pose.model_validate({"bones": bones}))
         return out
 
-    def compare_offscreen(self) -> tuple[ImageCheck, np.ndarray, np.ndarray] | None:
-        """Both paths' neutral frames and how far apart they are, leaving the offscreen path on; None (and
+    def compare_offscreen(self) -> ImageCheck | None:
+        """How far the two paths' neutral frames are apart, leaving the offscreen path on; None (and
         Workbench on) where it cannot draw. For registration, which decides the path."""
         self._pending, self._view = False, self._offscreen()
         if self._view is None:
@@ -132,8 +131,8 @@ class BlenderEngine:
         if drawn is None:
             return None
         diff = np.abs(drawn.astype(np.int16) - reference.astype(np.int16))
-        return (ImageCheck(mad=round(float(diff.mean()), 4), max=int(diff.max()),
-                           share_over_16=round(float((diff.max(axis=2) > 16).mean()), 6)), reference, drawn)
+        return ImageCheck(mad=round(float(diff.mean()), 4), max=int(diff.max()),
+                          share_over_16=round(float((diff.max(axis=2) > 16).mean()), 6))
 
     def use_workbench(self) -> None:
         """Render with Workbench from now on (until the next load)."""
@@ -193,8 +192,7 @@ class BlenderEngine:
         try:
             return self._view.draw()
         except Exception as e:  # noqa: BLE001 - a draw that fails once is not trusted again
-            log.warning("offscreen draw failed (%s): rendering with Workbench",
-                        str(e).splitlines()[0] if str(e) else type(e).__name__)
+            log.warning("offscreen draw failed (%s): rendering with Workbench", untraced(str(e)) or type(e).__name__)
             self._view = None
             return None
 

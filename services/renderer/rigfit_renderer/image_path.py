@@ -30,10 +30,9 @@ def choose(engine: BlenderEngine, reg: Registration, renderer: str = "auto") -> 
     if renderer == "workbench":
         engine.use_workbench()
         return
-    compared = engine.compare_offscreen()
-    if compared is None:
+    check = engine.compare_offscreen()
+    if check is None:
         return
-    check = compared[0]
     reg.render.offscreen_check = check
     if check.mad <= AGREE_MAD and check.share_over_16 <= AGREE_SHARE:
         reg.render.engine = OFFSCREEN

@@ -19,6 +19,7 @@ import bpy
 import gpu
 import numpy as np
 
+from rigfit_proto.errors import untraced
 from rigfit_proto.registration import RenderSettings
 
 from .offscreen_shader import make_shader
@@ -153,7 +154,7 @@ class OffscreenView:
             self.offscreen = gpu.types.GPUOffScreen(self.width, self.height, format="RGBA32F")
             self.shader = make_shader()
         except Exception as e:  # noqa: BLE001 - any GPU failure means: use Workbench
-            raise OffscreenUnavailable(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
+            raise OffscreenUnavailable(untraced(str(e)) or type(e).__name__) from None
         self._lut: np.ndarray | None = None
         self._lights = self._light_uniforms()
         self._dynamic_format = _format(("pos", 3), ("nor", 3))

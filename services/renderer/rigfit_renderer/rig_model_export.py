@@ -294,6 +294,16 @@ def build(arm: bpy.types.Object, meshes: list[str], reg: Registration) -> tuple[
     return model, reasons
 
 
+def channels_at(control, d) -> tuple[mathutils.Vector, mathutils.Quaternion]:
+    """(location, unit rotation quaternion) of a FacialControl moved by d = 3 location deltas and 3 Euler XYZ
+    degrees from its neutral channels, as the trainer's ControlSpace maps them (location = neutral + d,
+    rotation = q_neutral * q(Euler XYZ d))."""
+    nt = control.neutral
+    q = mathutils.Quaternion(nt.rotation_quaternion) @ mathutils.Euler(np.radians(d[3:]), "XYZ").to_quaternion()
+    q.normalize()
+    return mathutils.Vector(nt.location) + mathutils.Vector(d[:3]), q
+
+
 def random_poses(reg: Registration, n: int, seed: int = CHECK_SEED) -> list[tuple[dict, dict]]:
     """n seeded random poses: ({control: (location, rotation_quaternion)}, {"MESH/KEY": value}); the first is
     the neutral pose. Deltas as the trainer's ControlSpace maps them (location = neutral + d,
@@ -303,14 +313,10 @@ def random_poses(reg: Registration, n: int, seed: int = CHECK_SEED) -> list[tupl
     for _ in range(n):
         bones = {}
         for c in reg.facial_controls:
-            ss, nt = c.search_space, c.neutral
+            ss = c.search_space
             lo = np.array([r[0] for r in ss.location] + [r[0] for r in ss.rotation_euler_deg])
             hi = np.array([r[1] for r in ss.location] + [r[1] for r in ss.rotation_euler_deg])
-            d = lo + rng.uniform(0, 1, 6) * (hi - lo)
-            loc = mathutils.Vector(nt.location) + mathutils.Vector(d[:3])
-            q = mathutils.Quaternion(nt.rotation_quaternion) @ mathutils.Euler(np.radians(d[3:]), "XYZ").to_quaternion()
-            q.normalize()
-            bones[c.name] = (loc, q)
+            bones[c.name] = channels_at(c, lo + rng.uniform(0, 1, 6) * (hi - lo))
         keys = {f"{sk.mesh}/{sk.name}": float(rng.uniform(sk.range[0], sk.range[1])) for sk in reg.shape_keys}
         out.append((bones, keys))
     return out
