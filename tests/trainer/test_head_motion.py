@@ -226,11 +226,11 @@ def test_default_fit_recovers_a_turned_head(registered):
     assert "head" not in face_only["frames"][0]["bones"]
 
 
-@pytest.mark.xfail(reason="known drift: over noise seeds 0-10, 4 of 11 fits drift 0.6-1.0 px on Workbench frames and "
-                          "6 of 11 on offscreen ones (docs/fitting.md); the rest come back exactly neutral", strict=False)
+@needs_bpy
 def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered):
     """The sample rig is a bust: no static vertex holds the frame. A damaged neutral frame shifted by (2, -3) px
-    must come back neutral (the shift is the frame's similarity), not as a turned head or an opened jaw."""
+    must come back neutral (the shift is the frame's similarity), not as a turned head or an opened jaw, for
+    every noise seed tried (one seed alone was a coin toss before the frame's shift was held)."""
     import cv2
 
     from rigfit_trainer.local_pool import LocalPool
@@ -247,12 +247,13 @@ def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered)
         (neutral,) = render([space.neutral()])
         h, w = neutral.shape[:2]
         shifted = cv2.warpAffine(neutral, np.float32([[1, 0, 2], [0, 1, -3]]), (w, h), borderMode=cv2.BORDER_REPLICATE)
-        noisy = np.clip(shifted + np.random.default_rng(0).normal(0, 3, shifted.shape), 0, 255).astype(np.uint8)
-        method = build_method("flow", {}, RegContext.load(folder, reg))
-        res = method.fit(noisy, space, render, Budget(renders=40))
-    s = setup_for(RegContext.load(folder, reg), space)
-    rows = np.union1d(s.solve_rows(0.0), s.rigid)
-    drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - s.pixels(space.neutral()[None], rows)[0], axis=1)
-    print(f"shifted neutral: drift {drift.mean():.3f} px (max {drift.max():.2f}), similarity {method.similarity}")
-    assert drift.mean() < 0.3, drift.mean()
-    assert np.allclose(method.similarity[:2], (2, -3), atol=0.5), method.similarity
+        s = setup_for(RegContext.load(folder, reg), space)
+        rows = np.union1d(s.solve_rows(0.0), s.rigid)
+        for seed in range(4):
+            noisy = np.clip(shifted + np.random.default_rng(seed).normal(0, 3, shifted.shape), 0, 255).astype(np.uint8)
+            method = build_method("flow", {}, RegContext.load(folder, reg))
+            res = method.fit(noisy, space, render, Budget(renders=40))
+            drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - s.pixels(space.neutral()[None], rows)[0], axis=1)
+            print(f"seed {seed}: drift {drift.mean():.3f} px (max {drift.max():.2f}), similarity {method.similarity}")
+            assert drift.mean() < 0.3, (seed, drift.mean())
+            assert np.allclose(method.similarity[:2], (2, -3), atol=0.5), (seed, method.similarity)

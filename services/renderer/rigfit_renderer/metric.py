@@ -157,10 +157,10 @@ def ratios_from_npz(path: str | Path, fit: int, gt: int, neutral: int = 0) -> di
 def _face_mask(reg, arm, meshes: list[str], engine) -> np.ndarray:
     """(V,) bool face vertices of all skinned meshes (the rule in the module docstring)."""
     import bpy
-    import mathutils
 
     from rigfit_proto.pose import BoneChannels, Pose
 
+    from .rig_model_export import channels_at
     from .rigdata import bone_tree, evaluated_positions, mesh_weights, subtree_weight
 
     fh = float(reg.face_height)
@@ -191,18 +191,15 @@ def _face_mask(reg, arm, meshes: list[str], engine) -> np.ndarray:
         engine.apply(Pose())
         base = evaluated_positions(meshes)
         for c in unweighted:
-            n = c.neutral
             ranges = [*c.search_space.location, *c.search_space.rotation_euler_deg]
             for axis, (lo, hi) in enumerate(ranges):
                 if hi <= lo:
                     continue
                 d = np.zeros(6)
                 d[axis] = hi if abs(hi) >= abs(lo) else lo
-                loc = tuple(float(a + b) for a, b in zip(n.location, d[:3]))
-                turn = mathutils.Euler(np.radians(d[3:]), "XYZ").to_quaternion()
-                q = mathutils.Quaternion(n.rotation_quaternion) @ turn
-                rot = tuple(float(x) for x in q)
-                engine.apply(Pose(bones={c.name: BoneChannels(location=loc, rotation_quaternion=rot)}))
+                loc, q = channels_at(c, d)
+                engine.apply(Pose(bones={c.name: BoneChannels(location=tuple(float(v) for v in loc),
+                                                              rotation_quaternion=tuple(float(v) for v in q))}))
                 mask |= np.linalg.norm(evaluated_positions(meshes) - base, axis=1) > PROBE_TOL * fh
         engine.apply(Pose())
     return mask

@@ -48,11 +48,14 @@ or crop moving the whole frame: measured from the STATIC vertices (neither the f
 shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
 (30x the prior of the no-head joint case, so the head moves first). Without static vertices a shift of the
 whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is taken as the
-frame's, not the head's or the face's: S starts there and its prior pulls toward it. When the first flow
+frame's, not the head's or the face's: S's shift is held there (a bust's head and the frame's shift explain
+its flow alike, and the data cannot split them; it is measured against the start pose, not a u that noise may
+have moved), and S's scale and rotation stay free with their prior. When the first flow
 follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
 moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
 rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
-fit's S is a candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
+fit's S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is a
+candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
 (imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit
 (a fit is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel
 model `keep_start` defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space
@@ -75,6 +78,7 @@ from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext,
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
+from rigfit_trainer.methods.flow_frame import frame_shift, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
@@ -93,7 +97,8 @@ class Method:
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
 
     # -- one flow + solve -------------------------------------------------------------------------------
-    def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
+    def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray,
+                         q_start: np.ndarray):
         """Flow from the current view (the render at u moved by the similarity `sim`) to the target, sampled at
         visible vertices -> (face: indices into the face rows of those with a consistent flow, their flow
         goals (n, 2) in the target, aperture weights M (n, 2, 2); rigid: the same for the head's vertices no
@@ -148,63 +153,23 @@ class Method:
 
         rows = s.solve_rows(o.face_tol)
         idx, goal, mats = points(rows, stable=self._reuse > 0)
-        self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (frame_shift)
+        # (n, 2): where the solve points are in the target against where the start pose puts them under `sim`
+        # (flow_frame.frame_shift: the frame's shift is measured from the start, not from a drifting u)
+        self._from_start = goal - apply_similarity(sim, q_start[idx], s.centre)
         self._q = q_all[rows[idx]]  # their rig-model pixels at u (the solve's linearisation point)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
         if o.similarity > 0 and len(anchor):
             r_idx, r_goal, r_mats = points(anchor)
-            if len(r_idx) >= 20 or not s.has_head:  # no head row: fewer than 20 hold S (_stabilise)
+            if len(r_idx) >= 20 or not s.has_head:  # no head row: fewer than 20 hold S (flow_frame.stabilise)
                 rigid = (q_all[anchor][r_idx], r_goal, r_mats)
         self.last = {"points": len(idx), "visible": int(vis_all[rows].sum()),
                      "rigid": 0 if rigid is None else len(rigid[0])}
         return (idx, goal, mats), rigid
 
-    def _frame_shift(self) -> np.ndarray | None:
-        """The shift of the whole frame, when the flow at the solve points says so: (2,) px, the median flow,
-        if at least `frame_agree` of the points move within `frame_tol` px of it (a jaw or a smile moves a
-        minority; a turn of the head spreads the flow); else None."""
-        f, o = self._flow, self.options
-        if not o.frame_agree or len(f) < 20:
-            return None
-        t = np.median(f, axis=0)
-        agree = float(np.mean(np.linalg.norm(f - t, axis=1) <= o.frame_tol))
-        return t if agree >= o.frame_agree and np.linalg.norm(t) >= o.stab_min_px else None
-
-    def _stabilise(self, s: FlowSetup, sim: np.ndarray, rigid) -> np.ndarray:
-        """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
-        Huber IRLS; linear in (tx, ty, a, b)); `sim` unchanged when there are fewer than 20 of them, or when
-        fewer than `frame_agree` of them agree with it within 2 `frame_tol` px."""
-        if rigid is None or len(rigid[0]) < 20:
-            return sim
-        q, goal, mats = rigid
-        rel = q - s.centre
-        one, zero = np.ones(len(rel)), np.zeros(len(rel))
-        jac = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
-                        np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
-        rhs = goal - q  # model: p = q + J sim
-        x = sim.astype(np.float64).copy()
-        delta = float(self.options.huber)
-        for _ in range(5):
-            res = np.einsum("nad,d->na", jac, x) - rhs
-            r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-            wm = mats * np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-12))[:, None, None]
-            mj = np.einsum("nab,nbd->nad", wm, jac)
-            hess = np.einsum("nad,nae->de", jac, mj) + 1e-6 * np.diag([1, 1, s.scale_px ** 2, s.scale_px ** 2])
-            x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
-        change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
-        if change.max() < float(self.options.stab_min_px):
-            return sim
-        # the anchors must agree on it: where the moving head covers or uncovers some of them (the neck and
-        # collar of a warped frame), their flow is the head's, and a similarity fitted to it is not the frame's
-        res = np.einsum("nad,d->na", jac, x) - rhs
-        r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-        agree = float(np.mean(r <= 2.0 * float(self.options.frame_tol)))
-        return x if not self.options.frame_agree or agree >= float(self.options.frame_agree) else sim
-
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
-               goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False,
-               sim0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+               goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
+               hold_shift: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity,
         on the rig model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the
@@ -219,6 +184,8 @@ class Method:
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
         # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
         sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
+        if sim_on and hold_shift:  # the frame's measured shift: held where it is (scale and rotation stay free)
+            lam_sim[:2], sim_ref[:2] = 1e12, sim[:2]
         reg = np.concatenate([np.full(d, lam), lam_sim])
         # the rig-model pixels q (before the similarity) and their Jacobian (n, 2, D), reused while u moves
         # less than `jac_reuse` (flow_jacobian)
@@ -306,7 +273,7 @@ class Method:
                 best["loss"], self.similarity = loss, sim
             return view, loss
 
-        self.similarity = np.zeros(4)
+        self.similarity, self._frame_sims = np.zeros(4), []
         why, aligned = self._descend(s, target, tracker, view_of, u0, np.zeros(4), min_gain, align=True)
         if aligned is not None and tracker.exhausted() is None:
             # the flow followed little of the face: the motion may be too large for it. A second descent starts
@@ -331,13 +298,34 @@ class Method:
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
-        view = s.warp(start_img[0], self.similarity)
+        # the start under the fit's S, or under the frame's S as the first flow of a descent measured it (from
+        # the start's own image: later flows see a face that noise may have moved), whichever is closer
+        views = [s.warp(start_img[0], sim) for sim in [self.similarity, *self._frame_sims]]
+        losses = [pixel_loss(prepare(v), goal) for v in views]
+        view = views[int(np.argmin(losses))]
         prepared = prepare(view)
         start, best = affine_loss(prepared, goal), affine_loss(prepare(tracker.best_image), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < self._keep_start_fraction(s):
             tracker.best_u, tracker.best_image = np.array(u0, copy=True), view
             tracker.best_loss = pixel_loss(prepared, goal)
+
+    def _frame(self, frame: np.ndarray | None, sim: np.ndarray, anchored: np.ndarray, anchors: bool):
+        """The frame's similarity (a shift), measured once and then held: the head moved the face, not the frame,
+        only where the solve points disagree (flow_frame.frame_shift). A bust's head and the frame's shift
+        explain its flow alike, and the data cannot split them; on a rig with static anchors (`anchored`: their
+        similarity) the points' shift is the frame's only where it is a shift the anchors agree with, within
+        half of `frame_tol` (the face's texture measures it better than a collar's)."""
+        o = self.options
+        if frame is not None:
+            return frame
+        t = frame_shift(self._from_start, o, 0.0 if anchors else float(o.stab_min_px))
+        if t is None:
+            return None
+        cand = sim + np.array([t[0], t[1], 0.0, 0.0])
+        if anchors and (np.any(anchored[2:]) or np.abs(cand[:2] - anchored[:2]).max() > 0.5 * float(o.frame_tol)):
+            return None
+        return np.concatenate([cand[:2], [0.0, 0.0]]) if anchors else cand
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
@@ -346,6 +334,7 @@ class Method:
         similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent."""
         o, space = self.options, s.space
         cur, cur_sim = u0, sim0
+        q_start = s.pixels(u0[None], s.solve_rows(o.face_tol))[0]  # (rows, 2): the solve rows at the start
         frame = None  # the similarity of a whole-frame shift, once measured (frame_shift)
         aligned = None
         cur_view, cur_loss = view_of(cur, cur_sim)
@@ -355,17 +344,20 @@ class Method:
                 return why, aligned
             if pending is None:
                 with timed("correspond"):  # includes "flow"
-                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
+                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target, q_start)
                 if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
                     aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
                     return "converged", aligned
-                stab = self._stabilise(s, cur_sim, rigid)
-                if rigid is None and s.has_head and frame is None and (t := self._frame_shift()) is not None:
-                    frame = cur_sim + np.array([t[0], t[1], 0.0, 0.0])  # the frame moved: not the head, not the face
-                    stab = frame
+                stab = stabilise(s, cur_sim, rigid, o)
+                if s.has_head:
+                    frame = self._frame(frame, cur_sim, stab, rigid is not None)
+                    if frame is not None:
+                        stab = np.concatenate([frame[:2], cur_sim[2:]]) if rigid is None else frame
+                if k == 0:
+                    self._frame_sims.append(np.array(stab, copy=True))
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
-                                           sim0=frame)
+                                           sim0=frame, hold_shift=frame is not None)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())

@@ -23,13 +23,12 @@ _CACHE: dict = {}  # (reg_dir, npz mtime, control names) -> FlowSetup
 
 
 class FlowSetup:
-    """Per rig model and control space: the torch rig model, face vertex rows, camera, background, face height."""
+    """Per rig model and control space: the torch rig model, face vertex rows, camera, face height."""
 
     def __init__(self, reg, reg_dir: Path, space: ControlSpace, kind: str = "lbs"):
         import torch
 
         self.camera = reg.camera.model_dump()
-        self.background = np.asarray(reg.render.background, np.float64) * 255.0
         if kind == "lbs":
             from rigfit_proto.rig_model import RigModel
             from rigfit_trainer.rig_model import TorchRigModel
@@ -86,7 +85,9 @@ class FlowSetup:
         return moved
 
     def warp(self, img: np.ndarray, sim: np.ndarray) -> np.ndarray:
-        """The image moved by the similarity (apply_similarity), uncovered pixels in the background colour."""
+        """The image moved by the similarity (apply_similarity); uncovered pixels repeat the frame's edge (a body
+        cut by the frame's border goes on past it, as it does in a shifted deepfake frame; a background colour
+        fill there made an edge whose flow pulled the anchors of the stabilisation: docs/fitting.md)."""
         import cv2
 
         if not np.any(sim):
@@ -97,8 +98,7 @@ class FlowSetup:
         off_cv = lin @ np.array([0.5, 0.5]) + off - 0.5  # the same map in cv2's coordinates (centres at 0)
         m = np.hstack([lin, off_cv[:, None]]).astype(np.float64)
         h, w = img.shape[:2]
-        return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=tuple(float(v) for v in self.background))
+        return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def rows(self, tol: float) -> np.ndarray:
         return np.flatnonzero(self._moved > tol * self.face_height)
