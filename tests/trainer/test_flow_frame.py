@@ -2,17 +2,22 @@
 
 (a) A view moved by the similarity repeats the frame's edge where it uncovers pixels: a body cut by the frame's
     border goes on past it, as in a shifted deepfake frame (a background fill made an edge whose flow pulled the
-    stabilisation's anchors: a sumerian_cristine damaged neutral frame drifted 1.04 px, docs/zoo.md).
-(b) stabilise: anchors in a band below the face (a collar) with flow noise give the frame's shift alone, with no
-    scale or rotation, when they agree on a shift; a real zoom of the whole frame still gives the similarity.
+    stabilisation's anchors: a sumerian_cristine damaged neutral frame drifted 1.04 px, docs/fitting.md).
+(b) anchor_fit / stabilise: anchors in a band below the face (a collar) with flow noise give the shift alone,
+    with no scale or rotation, when they agree on a shift; a real zoom or roll of the whole frame (1-3%) still
+    gives the similarity.
 (c) frame_shift: the median flow when most points agree on it, None when they spread (a turned head).
+(d) Method._frame: on a bust the points' shift is the frame's (measured once); with static anchors only where
+    the anchors' own fit is a shift agreeing with it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from rigfit_trainer.methods.flow_frame import frame_shift, stabilise
+from rigfit_trainer.methods.flow import Method
+from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.methods.flow_setup import FlowSetup, apply_similarity
 
@@ -47,18 +52,24 @@ def test_collar_anchors_give_the_frame_shift_alone():
     goal[:, 0] += 0.004 * (q[:, 0] - 128.0)  # (a whole-frame scale would move y too)
     goal[:, 1] += 0.2 * np.sin(q[:, 0] / 20.0)
     mats = np.broadcast_to(np.eye(2), (len(q), 2, 2)).copy()
-    sim = stabilise(s, np.zeros(4), (q, goal, mats), OPTS)
+    fit = anchor_fit(s, np.zeros(4), (q, goal, mats), OPTS, shift_first=True)
+    assert fit[2]  # a shift alone
+    sim = stabilise(s, np.zeros(4), fit, OPTS)
     np.testing.assert_allclose(sim[:2], shift, atol=0.1)
     assert sim[2] == 0 and sim[3] == 0
 
 
-def test_a_zoom_of_the_whole_frame_is_still_a_similarity():
+@pytest.mark.parametrize("zoom, roll", [(0.01, 0.0), (0.02, 0.0), (0.03, 0.0), (0.0, 0.01)])
+@pytest.mark.parametrize("aperture", [1.0, 0.5])
+def test_a_zoom_or_roll_of_the_whole_frame_is_still_a_similarity(zoom, roll, aperture):
     s = _setup()
     q, rng = _collar()
-    truth = np.array([1.0, 0.5, 0.03, 0.0])  # 3% zoom about the face's centre: anchors spread by +-3 px
+    truth = np.array([1.0, 0.5, zoom, roll])  # 1% zoom about the face's centre: the collar spreads by +-1 px
     goal = apply_similarity(truth, q, s.centre) + rng.normal(0, 0.2, q.shape)
-    mats = np.broadcast_to(np.eye(2), (len(q), 2, 2)).copy()
-    sim = stabilise(s, np.zeros(4), (q, goal, mats), OPTS)
+    mats = aperture * np.broadcast_to(np.eye(2), (len(q), 2, 2))  # real apertures weigh below 1
+    fit = anchor_fit(s, np.zeros(4), (q, goal, mats), OPTS, shift_first=True)
+    assert not fit[2]
+    sim = stabilise(s, np.zeros(4), fit, OPTS)
     np.testing.assert_allclose(sim[:2], truth[:2], atol=0.3)
     np.testing.assert_allclose(sim[2:], truth[2:], atol=0.005)
 
@@ -71,3 +82,30 @@ def test_frame_shift_needs_agreement():
     assert frame_shift(flow, OPTS, 5.0) is None  # shorter than min_px
     turned = rng.uniform(-6, 6, (200, 2))  # a turned head spreads the flow
     assert frame_shift(turned, OPTS, 0.0) is None
+
+
+def _method_with_points_flow(flow: np.ndarray) -> Method:
+    m = Method()
+    m._from_start = flow  # the solve points' flow against the start pose (Method._correspondences)
+    return m
+
+
+def test_frame_on_a_bust_is_the_points_shift():
+    rng = np.random.default_rng(2)
+    m = _method_with_points_flow(np.array([2.0, -3.0]) + rng.normal(0, 0.2, (300, 2)))
+    frame = m._frame(None, np.zeros(4), None)
+    np.testing.assert_allclose(frame, (2.0, -3.0, 0.0, 0.0), atol=0.1)
+    assert m._frame(frame, np.ones(4), None) is frame  # measured once, then it stays
+    small = _method_with_points_flow(np.array([0.2, 0.1]) + rng.normal(0, 0.05, (300, 2)))
+    assert small._frame(None, np.zeros(4), None) is None  # below stab_min_px: not a shift of the frame
+
+
+def test_frame_with_anchors_needs_their_agreement():
+    rng = np.random.default_rng(3)
+    m = _method_with_points_flow(np.array([2.0, -2.0]) + rng.normal(0, 0.2, (300, 2)))
+    agreeing = (np.array([2.0, -1.85, 0.0, 0.0]), 0.9, True)  # a collar measuring the shift a little short
+    np.testing.assert_allclose(m._frame(None, np.zeros(4), agreeing), (2.0, -2.0, 0.0, 0.0), atol=0.1)
+    still = (np.zeros(4), 0.95, True)  # the anchors did not move: the head did
+    assert m._frame(None, np.zeros(4), still) is None
+    zoomed = (np.array([2.0, -2.0, 0.01, 0.0]), 0.9, False)  # the anchors saw a zoom, not a shift
+    assert m._frame(None, np.zeros(4), zoomed) is None

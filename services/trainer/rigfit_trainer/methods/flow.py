@@ -25,8 +25,8 @@ Each pass:
    residual r is measured as sqrt(r^T M r), M = T / (tr T + `aperture` * median tr T), T the view's
    structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
 3. stabilise (`similarity` 1; with a head row see below): S from the rigid vertices' flow alone (Huber
-   IRLS, linear in S). Solving S jointly with the controls lets expressions leak into it; rigid vertices
-   cannot smile. With fewer than 20 usable rigid points S stays as it is.
+   IRLS, linear in S; flow_frame.anchor_fit). Solving S jointly with the controls lets expressions leak into
+   it; rigid vertices cannot smile. With fewer than 20 usable rigid points S stays as it is.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
@@ -45,12 +45,13 @@ parameters like the others, and the rigid vertices (no facial control moves them
 face vertices in the solve, where their flow constrains the head; face, rigid vertices and face height are
 found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
 or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
-shoulders, collar) when at least 20 are visible, else solved jointly with a prior `head_sim_prior` per px^2
-(30x the prior of the no-head joint case, so the head moves first). Without static vertices a shift of the
-whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is taken as the
-frame's, not the head's or the face's: S's shift is held there (a bust's head and the frame's shift explain
-its flow alike, and the data cannot split them; it is measured against the start pose, not a u that noise may
-have moved), and S's scale and rotation stay free with their prior. When the first flow
+shoulders, collar) when at least 20 are visible (a shift alone where they agree on one:
+flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
+no-head joint case, so the head moves first). A shift of the whole frame (most solve points' flow agreeing on
+one shift, against the start pose: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
+(Method._frame): without static vertices, S starts there and, in the first descent of a cold start, its shift
+is held (a bust's head and the frame's shift explain its flow alike, and the data cannot split them; its
+scale and rotation stay free); with them, only where the anchors agree with it. When the first flow
 follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
 moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
 rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
@@ -78,7 +79,7 @@ from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext,
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
                                                 setup_for, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
-from rigfit_trainer.methods.flow_frame import frame_shift, stabilise
+from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
@@ -171,9 +172,10 @@ class Method:
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
                hold_shift: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
-        prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity,
-        on the rig model linearised at u (one batched Jacobian per pass: the render-in-the-loop corrects the
-        rest). Returns (new u, new similarity)."""
+        prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
+        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free), on the rig model linearised at u
+        (one batched Jacobian per pass: the render-in-the-loop corrects the rest). Returns (new u, new
+        similarity)."""
         o = self.options
         free = s.space.free
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
@@ -274,11 +276,11 @@ class Method:
             return view, loss
 
         self.similarity, self._frame_sims = np.zeros(4), []
-        why, aligned = self._descend(s, target, tracker, view_of, u0, np.zeros(4), min_gain, align=True)
+        why, aligned = self._descend(s, target, tracker, view_of, u0, np.zeros(4), min_gain, align=True, hold=not warm)
         if aligned is not None and tracker.exhausted() is None:
             # the flow followed little of the face: the motion may be too large for it. A second descent starts
             # from the image aligned onto the target; the better of the two (by pixel loss) is the fit
-            why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False)[0]
+            why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False, hold=False)[0]
         self._keep_start(s, tracker, goal, u0, start_img, warm)
         return tracker.result(why)
 
@@ -292,46 +294,53 @@ class Method:
     def _keep_start(self, s: FlowSetup, tracker: Tracker, goal: np.ndarray, u0: np.ndarray, start_img: list,
                     warm: bool) -> None:
         """A face change must explain the frame better than the start pose under the fit's similarity (the
-        frame's shift and scale alone) does. From neutral, a fit that lowers the colour-blind loss
-        (imaging.affine_loss) of that start by less than the fraction `keep_start` is noise: the start is the
-        fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
+        frame's shift and scale alone), or under the similarity a descent's first flow measured, does. From
+        neutral, a fit that lowers the colour-blind loss (imaging.affine_loss) of that start by less than the
+        fraction `keep_start` is noise: the start is the fit (`self.start_gain`: the fraction; None when nothing
+        was fitted)."""
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
         # the start under the fit's S, or under the frame's S as the first flow of a descent measured it (from
         # the start's own image: later flows see a face that noise may have moved), whichever is closer
-        views = [s.warp(start_img[0], sim) for sim in [self.similarity, *self._frame_sims]]
-        losses = [pixel_loss(prepare(v), goal) for v in views]
-        view = views[int(np.argmin(losses))]
-        prepared = prepare(view)
-        start, best = affine_loss(prepared, goal), affine_loss(prepare(tracker.best_image), goal)
+        sims = [self.similarity, *self._frame_sims]
+        views = [prepare(s.warp(start_img[0], sim)) for sim in sims]
+        losses = [affine_loss(v, goal) for v in views]
+        pick = int(np.argmin(losses))
+        start, best = losses[pick], affine_loss(prepare(tracker.best_image), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < self._keep_start_fraction(s):
-            tracker.best_u, tracker.best_image = np.array(u0, copy=True), view
-            tracker.best_loss = pixel_loss(prepared, goal)
+            tracker.best_u, tracker.best_image = np.array(u0, copy=True), s.warp(start_img[0], sims[pick])
+            tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
 
-    def _frame(self, frame: np.ndarray | None, sim: np.ndarray, anchored: np.ndarray, anchors: bool):
-        """The frame's similarity (a shift), measured once and then held: the head moved the face, not the frame,
-        only where the solve points disagree (flow_frame.frame_shift). A bust's head and the frame's shift
-        explain its flow alike, and the data cannot split them; on a rig with static anchors (`anchored`: their
-        similarity) the points' shift is the frame's only where it is a shift the anchors agree with, within
-        half of `frame_tol` (the face's texture measures it better than a collar's)."""
+    def _frame(self, frame: np.ndarray | None, sim: np.ndarray, fit) -> np.ndarray | None:
+        """The frame's similarity (a shift; once measured it stays): where the solve points' flow agrees on one
+        shift (flow_frame.frame_shift, against the start pose). A bust's head and the frame's shift explain its
+        flow alike, and the data cannot split them: a shift of at least `stab_min_px` is the frame's. With
+        static anchors (`fit`: their anchor_fit) the points' shift is the frame's only where the anchors' own
+        fit is a shift that agrees with it within half of `frame_tol` (the face's texture measures it better
+        than a collar does); where they disagree, the head moved, not the frame."""
         o = self.options
         if frame is not None:
             return frame
-        t = frame_shift(self._from_start, o, 0.0 if anchors else float(o.stab_min_px))
+        t = frame_shift(self._from_start, o, 0.0 if fit is not None else float(o.stab_min_px))
         if t is None:
             return None
         cand = sim + np.array([t[0], t[1], 0.0, 0.0])
-        if anchors and (np.any(anchored[2:]) or np.abs(cand[:2] - anchored[:2]).max() > 0.5 * float(o.frame_tol)):
+        if fit is None:
+            return cand
+        x, _, shift_only = fit
+        if not shift_only or np.abs(cand[:2] - x[:2]).max() > 0.5 * float(o.frame_tol):
             return None
-        return np.concatenate([cand[:2], [0.0, 0.0]]) if anchors else cand
+        return np.concatenate([cand[:2], [0.0, 0.0]])
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
-                 sim0: np.ndarray, min_gain: float, align: bool) -> tuple[str, np.ndarray | None]:
+                 sim0: np.ndarray, min_gain: float, align: bool, hold: bool) -> tuple[str, np.ndarray | None]:
         """Passes of flow + solve + render from (u0, sim0) (module docstring, steps 1-5). Returns why it stopped
         and, when `align` and the first flow followed less than `prealign` of the visible solve points, the
-        similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent."""
+        similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent.
+        `hold`: a bust's measured frame shift is held in the solve (the first descent of a cold start; a video's
+        frames start at S = 0 from the last fit, and there a shift of the face is more likely the head's)."""
         o, space = self.options, s.space
         cur, cur_sim = u0, sim0
         q_start = s.pixels(u0[None], s.solve_rows(o.face_tol))[0]  # (rows, 2): the solve rows at the start
@@ -349,15 +358,16 @@ class Method:
                     aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
                     return "converged", aligned
-                stab = stabilise(s, cur_sim, rigid, o)
+                fit = anchor_fit(s, cur_sim, rigid, o, shift_first=s.has_head)
+                stab = stabilise(s, cur_sim, fit, o)
                 if s.has_head:
-                    frame = self._frame(frame, cur_sim, stab, rigid is not None)
+                    frame = self._frame(frame, cur_sim, fit)
                     if frame is not None:
                         stab = np.concatenate([frame[:2], cur_sim[2:]]) if rigid is None else frame
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
-                                           sim0=frame, hold_shift=frame is not None)
+                                           sim0=frame, hold_shift=hold and frame is not None)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
@@ -374,6 +384,8 @@ class Method:
                     return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
+                if frame is not None and (hold or rigid is not None):  # a held shift is not halved
+                    half_sim = np.concatenate([frame[:2], half_sim[2:]])
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o.min_step and \
                         np.abs(half_sim - cur_sim).max() < o.min_step:
                     return "converged", aligned

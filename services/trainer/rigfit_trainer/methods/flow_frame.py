@@ -1,6 +1,6 @@
 """The frame's own motion in method flow: a 2D similarity S = (tx, ty, a, b) of the whole image measured from
-vertices no facial control moves (`stabilise`), and a shift of the whole frame read off the solve points'
-flow (`frame_shift`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
+anchor vertices no facial control moves (`anchor_fit`, `stabilise`), and a shift of the whole frame read off
+the solve points' flow (`frame_shift`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
 """
 
 from __future__ import annotations
@@ -22,38 +22,54 @@ def frame_shift(f: np.ndarray, o: FlowOptions, min_px: float) -> np.ndarray | No
     return t if agree >= o.frame_agree and np.linalg.norm(t) >= min_px else None
 
 
-def stabilise(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions) -> np.ndarray:
-    """The similarity that best moves the rigid vertices' pixels q to their flow goals (aperture-weighted,
-    Huber IRLS; linear in (tx, ty, a, b)): a shift alone when at least `frame_agree` of them agree with it
-    within 2 `frame_tol` px (anchors in a band below the face, shoulders and collar, pin a shift well but a
-    scale or rotation about the face poorly: noise there moves the face by a pixel), else the whole
-    similarity; `sim` unchanged when there are fewer than 20 of them, when it would move the face by less
-    than `stab_min_px`, or when fewer than `frame_agree` of them agree with the similarity either."""
+SHIFT_GAIN = 0.5  # a whole similarity must lower the anchors' robust residual by this share more than a shift
+
+
+def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
+               shift_first: bool) -> tuple[np.ndarray, float, bool] | None:
+    """The similarity that best moves the anchors' pixels q to their flow goals (aperture-weighted, Huber IRLS;
+    linear in (tx, ty, a, b)) -> (it, the share of anchors within 2 `frame_tol` of it, whether it is a shift
+    alone); None with fewer than 20 anchors. With `shift_first` (static anchors: a band below the face, collar
+    and shoulders, pins a shift well but a scale or rotation about the face poorly, and noise there moved the
+    face by a pixel) it is a shift alone when the anchors agree with one (`frame_agree`) and the whole
+    similarity lowers their robust residual by less than SHIFT_GAIN (noise: by 15-25%; a 1% zoom or roll of
+    the whole frame: by 80%, docs/fitting.md)."""
     if rigid is None or len(rigid[0]) < 20:
-        return sim
+        return None
     q, goal, mats = rigid
     rel = q - s.centre
     one, zero = np.ones(len(rel)), np.zeros(len(rel))
     jac = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
                     np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
     rhs = goal - q  # model: p = q + J sim
-    x, agree = _irls(jac[:, :, :2], rhs, mats, sim[:2], float(o.huber), float(o.frame_tol), 1e-6 * np.ones(2))
-    x = np.concatenate([x, [0.0, 0.0]])
-    if o.frame_agree and agree < float(o.frame_agree):
-        x, agree = _irls(jac, rhs, mats, sim, float(o.huber), float(o.frame_tol),
-                         1e-6 * np.array([1, 1, s.scale_px ** 2, s.scale_px ** 2]))
+    full = _irls(jac, rhs, mats, sim, float(o.huber), float(o.frame_tol),
+                 1e-6 * np.array([1, 1, s.scale_px ** 2, s.scale_px ** 2]))
+    if shift_first:
+        x, agree, cost = _irls(jac[:, :, :2], rhs, mats, sim[:2], float(o.huber), float(o.frame_tol), 1e-6 * np.ones(2))
+        if (not o.frame_agree or agree >= float(o.frame_agree)) and full[2] >= (1.0 - SHIFT_GAIN) * cost:
+            return np.concatenate([x, [0.0, 0.0]]), agree, True
+    return full[0], full[1], False
+
+
+def stabilise(s: FlowSetup, sim: np.ndarray, fit: tuple[np.ndarray, float, bool] | None,
+              o: FlowOptions) -> np.ndarray:
+    """The S the anchors' fit (anchor_fit) gives: `sim` unchanged without one, when it would move the face by
+    less than `stab_min_px`, or when fewer than `frame_agree` of the anchors agree with it (where the moving
+    head covers or uncovers some of them, the neck and collar of a warped frame, their flow is the head's, and
+    a similarity fitted to it is not the frame's)."""
+    if fit is None:
+        return sim
+    x, agree, _ = fit
     change = np.abs(x - sim) * np.array([1.0, 1.0, s.scale_px / 2, s.scale_px / 2])  # px at the face's edge
     if change.max() < float(o.stab_min_px):
         return sim
-    # the anchors must agree on it: where the moving head covers or uncovers some of them (the neck and
-    # collar of a warped frame), their flow is the head's, and a similarity fitted to it is not the frame's
     return x if not o.frame_agree or agree >= float(o.frame_agree) else sim
 
 
 def _irls(jac: np.ndarray, rhs: np.ndarray, mats: np.ndarray, x0: np.ndarray, delta: float, tol: float,
-          ridge: np.ndarray) -> tuple[np.ndarray, float]:
+          ridge: np.ndarray) -> tuple[np.ndarray, float, float]:
     """Huber IRLS of rhs (n, 2) ~ jac (n, 2, D) x under the aperture metrics mats (n, 2, 2) -> (x (D,), the
-    share of points whose residual is within 2 `tol` px)."""
+    share of points whose residual is within 2 `tol` px, the mean Huber cost at x)."""
     x = np.asarray(x0, np.float64).copy()
     for _ in range(5):
         res = np.einsum("nad,d->na", jac, x) - rhs
@@ -64,4 +80,5 @@ def _irls(jac: np.ndarray, rhs: np.ndarray, mats: np.ndarray, x0: np.ndarray, de
         x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
     res = np.einsum("nad,d->na", jac, x) - rhs
     r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-    return x, float(np.mean(r <= 2.0 * tol))
+    cost = float(np.mean(np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))))
+    return x, float(np.mean(r <= 2.0 * tol)), cost
