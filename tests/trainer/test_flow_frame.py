@@ -86,7 +86,7 @@ def test_frame_shift_needs_agreement():
 
 def _method_with_points_flow(flow: np.ndarray) -> Method:
     m = Method()
-    m._from_start = flow  # the solve points' flow against the start pose (Method._correspondences)
+    m._flow = flow  # the solve points' flow (Method._correspondences)
     return m
 
 

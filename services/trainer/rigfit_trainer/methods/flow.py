@@ -48,7 +48,7 @@ or crop moving the whole frame: measured from the STATIC vertices (neither the f
 shoulders, collar) when at least 20 are visible (a shift alone where they agree on one:
 flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
 no-head joint case, so the head moves first). A shift of the whole frame (most solve points' flow agreeing on
-one shift, against the start pose: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
+one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
 (Method._frame): without static vertices, S starts there and, in the first descent of a cold start, its shift
 is held (a bust's head and the frame's shift explain its flow alike, and the data cannot split them; its
 scale and rotation stay free); with them, only where the anchors agree with it. When the first flow
@@ -98,8 +98,7 @@ class Method:
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
 
     # -- one flow + solve -------------------------------------------------------------------------------
-    def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray,
-                         q_start: np.ndarray):
+    def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
         """Flow from the current view (the render at u moved by the similarity `sim`) to the target, sampled at
         visible vertices -> (face: indices into the face rows of those with a consistent flow, their flow
         goals (n, 2) in the target, aperture weights M (n, 2, 2); rigid: the same for the head's vertices no
@@ -154,9 +153,7 @@ class Method:
 
         rows = s.solve_rows(o.face_tol)
         idx, goal, mats = points(rows, stable=self._reuse > 0)
-        # (n, 2): where the solve points are in the target against where the start pose puts them under `sim`
-        # (flow_frame.frame_shift: the frame's shift is measured from the start, not from a drifting u)
-        self._from_start = goal - apply_similarity(sim, q_start[idx], s.centre)
+        self._flow = goal - px_all[rows][idx]  # (n, 2): the flow at the solve points (Method._frame)
         self._q = q_all[rows[idx]]  # their rig-model pixels at u (the solve's linearisation point)
         rigid = None
         anchor = s.static if s.has_head else s.rigid
@@ -315,7 +312,7 @@ class Method:
 
     def _frame(self, frame: np.ndarray | None, sim: np.ndarray, fit) -> np.ndarray | None:
         """The frame's similarity (a shift; once measured it stays): where the solve points' flow agrees on one
-        shift (flow_frame.frame_shift, against the start pose). A bust's head and the frame's shift explain its
+        shift (flow_frame.frame_shift). A bust's head and the frame's shift explain its
         flow alike, and the data cannot split them: a shift of at least `stab_min_px` is the frame's. With
         static anchors (`fit`: their anchor_fit) the points' shift is the frame's only where the anchors' own
         fit is a shift that agrees with it within half of `frame_tol` (the face's texture measures it better
@@ -323,7 +320,7 @@ class Method:
         o = self.options
         if frame is not None:
             return frame
-        t = frame_shift(self._from_start, o, 0.0 if fit is not None else float(o.stab_min_px))
+        t = frame_shift(self._flow, o, 0.0 if fit is not None else float(o.stab_min_px))
         if t is None:
             return None
         cand = sim + np.array([t[0], t[1], 0.0, 0.0])
@@ -339,12 +336,13 @@ class Method:
         """Passes of flow + solve + render from (u0, sim0) (module docstring, steps 1-5). Returns why it stopped
         and, when `align` and the first flow followed less than `prealign` of the visible solve points, the
         similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent.
-        `hold`: a bust's measured frame shift is held in the solve (the first descent of a cold start; a video's
-        frames start at S = 0 from the last fit, and there a shift of the face is more likely the head's)."""
+        `hold`: a bust's frame shift, when the first flow measured it, is held in the solve (the first descent
+        of a cold start; a video's frames start at S = 0 from the last fit, and there a shift of the face is
+        more likely the head's; later flows agree on a shift when the head has turned back and still has to
+        move: a head motion's GT lost 30% to a held shift)."""
         o, space = self.options, s.space
         cur, cur_sim = u0, sim0
-        q_start = s.pixels(u0[None], s.solve_rows(o.face_tol))[0]  # (rows, 2): the solve rows at the start
-        frame = None  # the similarity of a whole-frame shift, once measured (frame_shift)
+        frame, held = None, False  # the similarity of a whole-frame shift, once measured; is its shift held
         aligned = None
         cur_view, cur_loss = view_of(cur, cur_sim)
         pending = None  # a candidate to render (backtrack) instead of solving
@@ -353,7 +351,7 @@ class Method:
                 return why, aligned
             if pending is None:
                 with timed("correspond"):  # includes "flow"
-                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target, q_start)
+                    (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
                 if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
                     aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
@@ -361,13 +359,15 @@ class Method:
                 fit = anchor_fit(s, cur_sim, rigid, o, shift_first=s.has_head)
                 stab = stabilise(s, cur_sim, fit, o)
                 if s.has_head:
-                    frame = self._frame(frame, cur_sim, fit)
+                    was, frame = frame, self._frame(frame, cur_sim, fit)
+                    if was is None and frame is not None:  # a bust's: held when the first flow measured it
+                        held = hold and k == 0
                     if frame is not None:
                         stab = np.concatenate([frame[:2], cur_sim[2:]]) if rigid is None else frame
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
-                                           sim0=frame, hold_shift=hold and frame is not None)
+                                           sim0=frame, hold_shift=held)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
@@ -384,7 +384,7 @@ class Method:
                     return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
-                if frame is not None and (hold or rigid is not None):  # a held shift is not halved
+                if frame is not None and (held or rigid is not None):  # a held shift is not halved
                     half_sim = np.concatenate([frame[:2], half_sim[2:]])
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o.min_step and \
                         np.abs(half_sim - cur_sim).max() < o.min_step:
