@@ -7,8 +7,7 @@
     with no scale or rotation, when they agree on a shift; a real zoom or roll of the whole frame (1-3%) still
     gives the similarity.
 (c) frame_shift: the median flow when most points agree on it, None when they spread (a turned head).
-(d) Method._frame: on a bust the points' shift is the frame's (measured once); with static anchors only where
-    the anchors' own fit is a shift agreeing with it.
+(d) Method._frame: on a bust the points' shift is the frame's (measured once).
 """
 
 from __future__ import annotations
@@ -93,19 +92,8 @@ def _method_with_points_flow(flow: np.ndarray) -> Method:
 def test_frame_on_a_bust_is_the_points_shift():
     rng = np.random.default_rng(2)
     m = _method_with_points_flow(np.array([2.0, -3.0]) + rng.normal(0, 0.2, (300, 2)))
-    frame = m._frame(None, np.zeros(4), None)
+    frame = m._frame(None, np.zeros(4))
     np.testing.assert_allclose(frame, (2.0, -3.0, 0.0, 0.0), atol=0.1)
-    assert m._frame(frame, np.ones(4), None) is frame  # measured once, then it stays
+    assert m._frame(frame, np.ones(4)) is frame  # measured once, then it stays
     small = _method_with_points_flow(np.array([0.2, 0.1]) + rng.normal(0, 0.05, (300, 2)))
-    assert small._frame(None, np.zeros(4), None) is None  # below stab_min_px: not a shift of the frame
-
-
-def test_frame_with_anchors_needs_their_agreement():
-    rng = np.random.default_rng(3)
-    m = _method_with_points_flow(np.array([2.0, -2.0]) + rng.normal(0, 0.2, (300, 2)))
-    agreeing = (np.array([2.0, -1.85, 0.0, 0.0]), 0.9, True)  # a collar measuring the shift a little short
-    np.testing.assert_allclose(m._frame(None, np.zeros(4), agreeing), (2.0, -2.0, 0.0, 0.0), atol=0.1)
-    still = (np.zeros(4), 0.95, True)  # the anchors did not move: the head did
-    assert m._frame(None, np.zeros(4), still) is None
-    zoomed = (np.array([2.0, -2.0, 0.01, 0.0]), 0.9, False)  # the anchors saw a zoom, not a shift
-    assert m._frame(None, np.zeros(4), zoomed) is None
+    assert small._frame(None, np.zeros(4)) is None  # below stab_min_px: not a shift of the frame

@@ -47,11 +47,11 @@ found from the facial controls alone. S then stands for what the head cannot exp
 or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
 shoulders, collar) when at least 20 are visible (a shift alone where they agree on one:
 flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
-no-head joint case, so the head moves first). A shift of the whole frame (most solve points' flow agreeing on
-one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
-(Method._frame): without static vertices, S starts there and, in the first descent of a cold start, its shift
-is held (a bust's head and the frame's shift explain its flow alike, and the data cannot split them; its
-scale and rotation stay free); with them, only where the anchors agree with it. When the first flow
+no-head joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve
+points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
+(Method._frame): S starts there and its prior pulls toward it; when the first flow of a cold start measured
+it, its shift is held (a bust's head and the frame's shift explain its flow alike, and the data cannot split
+them; its scale and rotation stay free). When the first flow
 follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
 moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
 rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
@@ -310,26 +310,16 @@ class Method:
             tracker.best_u, tracker.best_image = np.array(u0, copy=True), s.warp(start_img[0], sims[pick])
             tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
 
-    def _frame(self, frame: np.ndarray | None, sim: np.ndarray, fit) -> np.ndarray | None:
-        """The frame's similarity (a shift; once measured it stays): where the solve points' flow agrees on one
-        shift (flow_frame.frame_shift). A bust's head and the frame's shift explain its
-        flow alike, and the data cannot split them: a shift of at least `stab_min_px` is the frame's. With
-        static anchors (`fit`: their anchor_fit) the points' shift is the frame's only where the anchors' own
-        fit is a shift that agrees with it within half of `frame_tol` (the face's texture measures it better
-        than a collar does); where they disagree, the head moved, not the frame."""
-        o = self.options
+    def _frame(self, frame: np.ndarray | None, sim: np.ndarray) -> np.ndarray | None:
+        """A bust's frame similarity (a shift; once measured it stays): where the solve points' flow agrees on
+        one shift of at least `stab_min_px` (flow_frame.frame_shift). A bust's head and the frame's shift
+        explain its flow alike, and the data cannot split them. (On a rig with static anchors their S stands:
+        taking the points' shift there where the anchors agreed with it gave a small head translation of a
+        clean frame to the frame, docs/fitting.md.)"""
         if frame is not None:
             return frame
-        t = frame_shift(self._flow, o, 0.0 if fit is not None else float(o.stab_min_px))
-        if t is None:
-            return None
-        cand = sim + np.array([t[0], t[1], 0.0, 0.0])
-        if fit is None:
-            return cand
-        x, _, shift_only = fit
-        if not shift_only or np.abs(cand[:2] - x[:2]).max() > 0.5 * float(o.frame_tol):
-            return None
-        return np.concatenate([cand[:2], [0.0, 0.0]])
+        t = frame_shift(self._flow, self.options, float(self.options.stab_min_px))
+        return None if t is None else sim + np.array([t[0], t[1], 0.0, 0.0])
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool, hold: bool) -> tuple[str, np.ndarray | None]:
@@ -358,12 +348,12 @@ class Method:
                     return "converged", aligned
                 fit = anchor_fit(s, cur_sim, rigid, o, shift_first=s.has_head)
                 stab = stabilise(s, cur_sim, fit, o)
-                if s.has_head:
-                    was, frame = frame, self._frame(frame, cur_sim, fit)
-                    if was is None and frame is not None:  # a bust's: held when the first flow measured it
+                if s.has_head and rigid is None:
+                    was, frame = frame, self._frame(frame, cur_sim)
+                    if was is None and frame is not None:  # held when the first flow measured it
                         held = hold and k == 0
                     if frame is not None:
-                        stab = np.concatenate([frame[:2], cur_sim[2:]]) if rigid is None else frame
+                        stab = np.concatenate([frame[:2], cur_sim[2:]])
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
@@ -384,7 +374,7 @@ class Method:
                     return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
-                if frame is not None and (held or rigid is not None):  # a held shift is not halved
+                if held:  # a held shift is not halved
                     half_sim = np.concatenate([frame[:2], half_sim[2:]])
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o.min_step and \
                         np.abs(half_sim - cur_sim).max() < o.min_step:

@@ -31,8 +31,9 @@ def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
     linear in (tx, ty, a, b)) -> (it, the share of anchors within 2 `frame_tol` of it, whether it is a shift
     alone); None with fewer than 20 anchors. With `shift_first` (static anchors: a band below the face, collar
     and shoulders, pins a shift well but a scale or rotation about the face poorly, and noise there moved the
-    face by a pixel) it is a shift alone when the anchors agree with one (`frame_agree`) and the whole
-    similarity lowers their robust residual by less than SHIFT_GAIN (noise: by 15-25%; a 1% zoom or roll of
+    face by a pixel) it is a shift alone when the anchors agree with one and with the whole similarity
+    (`frame_agree`: where the moving head covers some of them, they agree with neither, and a shift fitted to
+    them is the head's) and the whole similarity lowers their robust residual by less than SHIFT_GAIN (noise: by 15-25%; a 1% zoom or roll of
     the whole frame: by 80%, docs/fitting.md)."""
     if rigid is None or len(rigid[0]) < 20:
         return None
@@ -46,7 +47,8 @@ def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
                  1e-6 * np.array([1, 1, s.scale_px ** 2, s.scale_px ** 2]))
     if shift_first:
         x, agree, cost = _irls(jac[:, :, :2], rhs, mats, sim[:2], float(o.huber), float(o.frame_tol), 1e-6 * np.ones(2))
-        if (not o.frame_agree or agree >= float(o.frame_agree)) and full[2] >= (1.0 - SHIFT_GAIN) * cost:
+        ok = not o.frame_agree or min(agree, full[1]) >= float(o.frame_agree)  # both agree: no head in the anchors
+        if ok and full[2] >= (1.0 - SHIFT_GAIN) * cost:
             return np.concatenate([x, [0.0, 0.0]]), agree, True
     return full[0], full[1], False
 
