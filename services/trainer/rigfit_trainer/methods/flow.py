@@ -45,11 +45,11 @@ parameters like the others, and the rigid vertices (no facial control moves them
 face vertices in the solve, where their flow constrains the head; face, rigid vertices and face height are
 found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
 or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
-shoulders, collar) when at least 20 are visible (a shift alone where they agree on one:
-flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
-no-head joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve
-points' flow agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's
-(Method._frame): S starts there and its prior pulls toward it; when the first flow of a cold start measured
+shoulders, collar) when at least 20 are visible (a shift alone where they agree on one and a scale or rotation
+lowers their robust cost by less than half: flow_frame.anchor_fit), else solved jointly with a prior
+`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first). Without static
+vertices a shift of the whole frame (most solve points' flow agreeing on one shift: `frame_agree`,
+`frame_tol`) is the frame's, not the head's or the face's (Method._frame): S starts there and its prior pulls toward it; when the first flow of a cold start measured
 it, its shift is held (a bust's head and the frame's shift explain its flow alike, and the data cannot split
 them; its scale and rotation stay free). When the first flow
 follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
@@ -311,8 +311,9 @@ class Method:
             tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
 
     def _frame(self, frame: np.ndarray | None, sim: np.ndarray) -> np.ndarray | None:
-        """A bust's frame similarity (a shift; once measured it stays): where the solve points' flow agrees on
-        one shift of at least `stab_min_px` (flow_frame.frame_shift). A bust's head and the frame's shift
+        """The frame similarity of a rig with a head row and no static anchors in view, a bust (a shift; once
+        measured it stays): where the solve points' flow agrees on one shift of at least `stab_min_px`
+        (flow_frame.frame_shift). A bust's head and the frame's shift
         explain its flow alike, and the data cannot split them. (On a rig with static anchors their S stands:
         taking the points' shift there where the anchors agreed with it gave a small head translation of a
         clean frame to the frame, docs/fitting.md.)"""
@@ -348,11 +349,11 @@ class Method:
                     return "converged", aligned
                 fit = anchor_fit(s, cur_sim, rigid, o, shift_first=s.has_head)
                 stab = stabilise(s, cur_sim, fit, o)
-                if s.has_head and rigid is None:
+                if s.has_head and rigid is None and o.similarity > 0:
                     was, frame = frame, self._frame(frame, cur_sim)
                     if was is None and frame is not None:  # held when the first flow measured it
                         held = hold and k == 0
-                    if frame is not None:
+                    if frame is not None and (held or was is None):  # else the solve moved S from there
                         stab = np.concatenate([frame[:2], cur_sim[2:]])
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
@@ -374,7 +375,7 @@ class Method:
                     return "converged", aligned
             else:  # worse: next try halfway back toward the best
                 half, half_sim = 0.5 * (cur + new), 0.5 * (cur_sim + new_sim)
-                if held:  # a held shift is not halved
+                if held and rigid is None:  # a held shift is not halved
                     half_sim = np.concatenate([frame[:2], half_sim[2:]])
                 if np.abs(half - cur)[space.free].max(initial=0.0) < o.min_step and \
                         np.abs(half_sim - cur_sim).max() < o.min_step:

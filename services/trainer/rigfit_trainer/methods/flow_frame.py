@@ -22,7 +22,7 @@ def frame_shift(f: np.ndarray, o: FlowOptions, min_px: float) -> np.ndarray | No
     return t if agree >= o.frame_agree and np.linalg.norm(t) >= min_px else None
 
 
-SHIFT_GAIN = 0.5  # a whole similarity must lower the anchors' robust residual by this share more than a shift
+SHIFT_GAIN = 0.5  # the share by which a whole similarity must lower the anchors' robust cost below a shift's
 
 
 def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
@@ -33,8 +33,8 @@ def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
     and shoulders, pins a shift well but a scale or rotation about the face poorly, and noise there moved the
     face by a pixel) it is a shift alone when the anchors agree with one and with the whole similarity
     (`frame_agree`: where the moving head covers some of them, they agree with neither, and a shift fitted to
-    them is the head's) and the whole similarity lowers their robust residual by less than SHIFT_GAIN (noise: by 15-25%; a 1% zoom or roll of
-    the whole frame: by 80%, docs/fitting.md)."""
+    them is the head's) and the whole similarity lowers their robust cost by less than SHIFT_GAIN (noise: by
+    16-26%; a 1% zoom or roll of the whole frame: by 79-80%, docs/fitting.md)."""
     if rigid is None or len(rigid[0]) < 20:
         return None
     q, goal, mats = rigid
