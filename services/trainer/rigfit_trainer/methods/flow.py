@@ -52,8 +52,8 @@ vertices a shift of the whole frame (most solve points' flow agreeing on one shi
 `frame_tol`) is the frame's, not the head's or the face's (Method._frame): S starts there and its prior
 pulls toward it; when the first flow of a cold start measured it, its shift is held (a bust's head and the
 frame's shift explain its flow alike, and the data cannot split them; its scale and rotation stay free).
-When the first flow follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and
-moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
+When the first flow follows less than `prealign` of the visible solve points (a motion too large for it,
+such as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
 rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
 fit's S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is a
 candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
