@@ -39,29 +39,28 @@ Each pass:
    that fraction ("converged"); `warm_min_gain` is the min_gain of a fit that starts away from neutral (a
    video's warm start, the start encoder's prediction).
 
-`self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the
-space (params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are
-parameters like the others, and the rigid vertices (no facial control moves them, the head does) join the
-face vertices in the solve, where their flow constrains the head; face, rigid vertices and face height are
-found from the facial controls alone. S then stands for what the head cannot explain, the deepfake's camera
-or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head moves them:
-shoulders, collar) when at least 20 are visible (a shift alone where they agree on one and a scale or rotation
-lowers their robust cost by less than half: flow_frame.anchor_fit), else solved jointly with a prior
-`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first). Without static
-vertices a shift of the whole frame (most solve points' flow agreeing on one shift: `frame_agree`,
-`frame_tol`) is the frame's, not the head's or the face's (Method._frame): S starts there and its prior
-pulls toward it; when the first flow of a cold start measured it, its shift is held (a bust's head and the
-frame's shift explain its flow alike, and the data cannot split them; its scale and rotation stay free).
-When the first flow follows less than `prealign` of the visible solve points (a motion too large for it,
-such as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC, translation and
-rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the
-fit's S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is a
-candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
-(imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit
-(a fit is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel
-model `keep_start` defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space
-(params.py) are parameters like any other: the rig model moves the vertices by their deltas. Setup per (reg_dir,
-controls) is cached in the process (rig model, face, rigid and static vertices).
+`self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the space
+(params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are parameters
+like the others, and the rigid vertices (no facial control moves them, the head does) join the face vertices in the
+solve, where their flow constrains the head; face, rigid vertices and face height are found from the facial controls
+alone. S then stands for what the head cannot explain, the deepfake's camera or crop moving the whole frame:
+measured from the STATIC vertices (neither the face nor the head moves them: shoulders, collar) when at least 20 are
+visible (a shift alone where they agree on one and a scale or rotation lowers their robust cost by less than half:
+flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the no-head
+joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve points' flow
+agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's (Method._frame): S
+starts there and its prior pulls toward it; when the first flow of a cold start measured it, its shift is held (a
+bust's head and the frame's shift explain its flow alike, and the data cannot split them; its scale and rotation
+stay free). When the first flow follows less than `prealign` of the visible solve points (a motion too large for it,
+such as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC,
+translation and rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start
+under the fit's S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is
+a candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
+(imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit (a fit
+is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel model `keep_start`
+defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space (params.py) are parameters like any
+other: the rig model moves the vertices by their deltas. Setup per (reg_dir, controls) is cached in the process (rig
+model, face, rigid and static vertices).
 
 Why it is built this way, with the measurements behind each choice and what was tried and removed:
 docs/fitting.md ("flow").
