@@ -198,8 +198,7 @@ def _face_mask(reg, arm, meshes: list[str], engine) -> np.ndarray:
                 d = np.zeros(6)
                 d[axis] = hi if abs(hi) >= abs(lo) else lo
                 loc, q = channels_at(c, d)
-                engine.apply(Pose(bones={c.name: BoneChannels(location=tuple(float(v) for v in loc),
-                                                              rotation_quaternion=tuple(float(v) for v in q))}))
+                engine.apply(Pose(bones={c.name: BoneChannels(location=tuple(loc), rotation_quaternion=tuple(q))}))
                 mask |= np.linalg.norm(evaluated_positions(meshes) - base, axis=1) > PROBE_TOL * fh
         engine.apply(Pose())
     return mask

@@ -1,12 +1,12 @@
 """The offscreen path's shader: Workbench-style studio lighting in view space, written for rigfit.
 
-Lighting model (Workbench's "studio" solid lighting, as Blender documents and draws it): up to four
-view-space lights, each with a diffuse colour, a specular colour and a wrap ("smooth") factor, plus an
-ambient colour. Diffuse per light: clamp((N.L + w) / (1 + w)^2, 0, 1), the division by Workbench's
-approximate reciprocal (a bit-trick estimate a few percent low, reproduced so the pixels agree).
-Specular (when on): normalised Blinn-Phong with shininess 2^(10 (1 - roughness)(1 - w) + 1), blended toward a wrapped environment term by
-w^2, scaled by a Fresnel-like factor; the diffuse part loses the mean specular energy. Back faces are lit
-with the flipped normal. Output: linear RGB and the material's alpha (the caller blends and encodes).
+Lighting model (Workbench's "studio" solid lighting, as Blender documents and draws it): up to four view-space
+lights, each with a diffuse colour, a specular colour and a wrap ("smooth") factor, plus an ambient colour.
+Diffuse per light: clamp((N.L + w) / (1 + w)^2, 0, 1), the division by Workbench's approximate reciprocal (a
+bit-trick estimate a few percent low, reproduced so the pixels agree). Specular (when on): normalised
+Blinn-Phong with shininess 2^(10 (1 - roughness)(1 - w) + 1), blended toward a wrapped environment term by w^2,
+scaled by a Fresnel-like factor; the diffuse part loses the mean specular energy. Back faces are lit with the
+flipped normal. Output: linear RGB and the material's alpha (the caller blends and encodes).
 """
 
 from __future__ import annotations

@@ -75,8 +75,8 @@ import numpy as np
 
 from rigfit_trainer.imaging import affine_loss, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
-from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, apply_similarity, normalised_gray, sample_field,
-                                                setup_for, visible)
+from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, huber,
+                                                normalised_gray, sample_field, setup_for, similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
@@ -199,18 +199,14 @@ class Method:
             if not want_jac:
                 return px, None
             jx = np.stack([a_ * jq[:, 0] - b_ * jq[:, 1], b_ * jq[:, 0] + a_ * jq[:, 1]], 1)  # (n, 2, D)
-            one, zero = np.ones(len(rel)), np.zeros(len(rel))
-            js = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
-                           np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
-            return px, np.concatenate([jx, js], axis=2)
+            return px, np.concatenate([jx, similarity_jacobian(rel)], axis=2)  # (n, 2, D + 4)
 
         def terms(xv, sv, want_jac):  # (cost, its Gauss-Newton Hessian and gradient when want_jac)
             px, jac = model(xv, sv, want_jac)
             dz = np.concatenate([xv - x0, sv - sim_ref])
             res = px - goal  # (n, 2)
-            r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))  # |r|_M per point
-            rho = np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
-            total = float(rho.sum() / n + 0.5 * np.sum(reg * dz ** 2))
+            r = aperture_norm(res, mats)  # |r|_M per point
+            total = float(huber(r, delta).sum() / n + 0.5 * np.sum(reg * dz ** 2))
             if not want_jac:
                 return total, None, None
             wt = np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-12))  # IRLS weights
@@ -300,20 +296,21 @@ class Method:
         # the start under the fit's S, or under the frame's S as the first flow of a descent measured it (from
         # the start's own image: later flows see a face that noise may have moved), whichever is closer
         sims = [self.similarity, *self._frame_sims]
-        views = [prepare(s.warp(start_img[0], sim)) for sim in sims]
+        warped = [s.warp(start_img[0], sim) for sim in sims]
+        views = [prepare(w) for w in warped]
         losses = [affine_loss(v, goal) for v in views]
         pick = int(np.argmin(losses))
         start, best = losses[pick], affine_loss(prepare(tracker.best_image), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < self._keep_start_fraction(s):
-            tracker.best_u, tracker.best_image = np.array(u0, copy=True), s.warp(start_img[0], sims[pick])
+            tracker.best_u, tracker.best_image = np.array(u0, copy=True), warped[pick]
             tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
 
     def _frame(self, frame: np.ndarray | None, sim: np.ndarray) -> np.ndarray | None:
         """The frame similarity of a rig with a head row and no static anchors in view, a bust (a shift; once
         measured it stays): where the solve points' flow agrees on one shift of at least `stab_min_px`
-        (flow_frame.frame_shift). A bust's head and the frame's shift
-        explain its flow alike, and the data cannot split them. (On a rig with static anchors their S stands:
+        (flow_frame.frame_shift). A bust's head and the frame's shift explain its flow alike, and the data
+        cannot split them. (On a rig with static anchors their S stands:
         taking the points' shift there where the anchors agreed with it gave a small head translation of a
         clean frame to the frame, docs/fitting.md.)"""
         if frame is not None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from rigfit_trainer.methods.flow_options import FlowOptions
-from rigfit_trainer.methods.flow_setup import FlowSetup
+from rigfit_trainer.methods.flow_setup import FlowSetup, aperture_norm, huber, similarity_jacobian
 
 
 def frame_shift(f: np.ndarray, o: FlowOptions, min_px: float) -> np.ndarray | None:
@@ -38,10 +38,7 @@ def anchor_fit(s: FlowSetup, sim: np.ndarray, rigid, o: FlowOptions,
     if rigid is None or len(rigid[0]) < 20:
         return None
     q, goal, mats = rigid
-    rel = q - s.centre
-    one, zero = np.ones(len(rel)), np.zeros(len(rel))
-    jac = np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
-                    np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)  # (n, 2, 4)
+    jac = similarity_jacobian(q - s.centre)  # (n, 2, 4)
     rhs = goal - q  # model: p = q + J sim
     full = _irls(jac, rhs, mats, sim, float(o.huber), float(o.frame_tol),
                  1e-6 * np.array([1, 1, s.scale_px ** 2, s.scale_px ** 2]))
@@ -74,13 +71,10 @@ def _irls(jac: np.ndarray, rhs: np.ndarray, mats: np.ndarray, x0: np.ndarray, de
     share of points whose residual is within 2 `tol` px, the mean Huber cost at x)."""
     x = np.asarray(x0, np.float64).copy()
     for _ in range(5):
-        res = np.einsum("nad,d->na", jac, x) - rhs
-        r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
+        r = aperture_norm(np.einsum("nad,d->na", jac, x) - rhs, mats)
         wm = mats * np.where(r <= delta, 1.0, delta / np.maximum(r, 1e-12))[:, None, None]
         mj = np.einsum("nab,nbd->nad", wm, jac)
         hess = np.einsum("nad,nae->de", jac, mj) + np.diag(ridge)
         x = np.linalg.solve(hess, np.einsum("nad,na->d", mj, rhs))
-    res = np.einsum("nad,d->na", jac, x) - rhs
-    r = np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
-    cost = float(np.mean(np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))))
-    return x, float(np.mean(r <= 2.0 * tol)), cost
+    r = aperture_norm(np.einsum("nad,d->na", jac, x) - rhs, mats)
+    return x, float(np.mean(r <= 2.0 * tol)), float(np.mean(huber(r, delta)))

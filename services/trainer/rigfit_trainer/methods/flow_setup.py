@@ -170,6 +170,23 @@ def apply_similarity(sim: np.ndarray, pts: np.ndarray, centre: np.ndarray) -> np
     return centre + sim[:2] + np.stack([a * rel[:, 0] - b * rel[:, 1], b * rel[:, 0] + a * rel[:, 1]], 1)
 
 
+def similarity_jacobian(rel: np.ndarray) -> np.ndarray:
+    """(n, 2, 4) derivative of apply_similarity's pixels by (tx, ty, a, b) at pixels `rel` (n, 2) about the centre."""
+    one, zero = np.ones(len(rel)), np.zeros(len(rel))
+    return np.stack([np.stack([one, zero, rel[:, 0], -rel[:, 1]], 1),
+                     np.stack([zero, one, rel[:, 1], rel[:, 0]], 1)], 1)
+
+
+def aperture_norm(res: np.ndarray, mats: np.ndarray) -> np.ndarray:
+    """(n,) |r|_M = sqrt(r^T M r) of residuals res (n, 2) under the aperture metrics mats (n, 2, 2)."""
+    return np.sqrt(np.maximum(np.einsum("na,nab,nb->n", res, mats, res), 0.0))
+
+
+def huber(r: np.ndarray, delta: float) -> np.ndarray:
+    """Huber's loss of residual lengths r: quadratic up to `delta`, linear beyond."""
+    return np.where(r <= delta, 0.5 * r * r, delta * (r - 0.5 * delta))
+
+
 def sample_field(field: np.ndarray, px: np.ndarray) -> np.ndarray:
     """Bilinear samples (N, 2) of an (H, W, 2) field at pixel positions px (N, 2) (x, y; pixel centres at +0.5)."""
     import cv2
