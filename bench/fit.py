@@ -48,6 +48,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import targets  # noqa: E402  (bench/targets.py)
+import views  # noqa: E402  (bench/views.py)
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_proto.registration import Registration  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
@@ -152,6 +153,13 @@ class RigRun:
         self.gt_faces = targets.face_set(self.reg_dir, [Pose()] + [g.pose for g in self.gts], self.cache,
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None
+        self.fit_ctx, self.view = self.ctx, None  # what methods fit through: the registration, or --view's camera
+        if args.view:
+            folder, cam, affine = views.make_view(self.reg_dir, args.view, args.work / "view" / name
+                                                  / args.view.replace(":", "-"))
+            self.view = (folder, cam, affine, None)
+            camera = type(self.reg.camera).model_validate(cam)
+            self.fit_ctx = RegContext(self.reg.model_copy(update={"camera": camera}), self.reg_dir)
         self.encoder = None
         if args.start == "encoder":  # the rig's prepared start encoder (rigfit prepare), trained here if absent
             from rigfit_trainer.fit import load_encoder
@@ -175,14 +183,28 @@ class RigRun:
             self._rig = self.pool().add_rig(self.reg_dir)
         return self._rig
 
-    def render_poses(self, poses: list[Pose]) -> list[np.ndarray]:
+    def fit_target(self, i: int, kind: str) -> np.ndarray:
+        """Target i as the fit sees it: in the registration's camera, or resampled into --view's."""
+        img = self.target(i, kind)
+        return img if self.view is None else views.to_view(img, self.view[2], self.view[1])
+
+    def render_fit(self, poses: list[Pose]) -> list[np.ndarray]:
+        """What methods render: the registration's camera, or --view's."""
+        if self.view is None:
+            return self.render_poses(poses)
+        folder, cam, affine, rig = self.view
+        if rig is None:
+            self.view = (folder, cam, affine, rig := self.pool().add_rig(folder))
+        return self.render_poses(poses, rig)
+
+    def render_poses(self, poses: list[Pose], rig=None) -> list[np.ndarray]:
         """Renders through the pool: <= 256 poses per batch, split over the workers."""
         if not poses:
             return []
         n = max(-(-len(poses) // 256), min(self.args.workers, len(poses)))
         step = -(-len(poses) // n)
         batches = [poses[i:i + step] for i in range(0, len(poses), step)]
-        return [img for b in self.pool().render_batches(self.rig(), batches) for img in b]
+        return [img for b in self.pool().render_batches(rig or self.rig(), batches) for img in b]
 
     def target(self, i: int, kind: str) -> np.ndarray:
         if self._clean is None:
@@ -207,14 +229,14 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
         return {"pose": Pose(), "seconds": 0.0, "renders": 0, "stopped": "pseudo", "loss": None}
     if method == "oracle":
         return {"pose": g.pose, "seconds": 0.0, "renders": 0, "stopped": "pseudo", "loss": None}
-    target = run.target(i, kind)
-    render = lambda us: run.render_poses(run.space.to_poses(us))  # noqa: E731
+    target = run.fit_target(i, kind)
+    render = lambda us: run.render_fit(run.space.to_poses(us))  # noqa: E731
     t0 = time.monotonic()
     init, extra = run.space.neutral(), 0
     if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
         init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
         extra = 1
-    m = build_method(method, dict(run.args.method_options), run.ctx)
+    m = build_method(method, dict(run.args.method_options), run.fit_ctx)
     res = m.fit(target, run.space, render, budget, init=init)
     return {"start_gain": getattr(m, "start_gain", None),
             "pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,
@@ -284,6 +306,9 @@ def parse_args(argv):
                     help="JSON options for the methods (e.g. {\"passes\": 3}); use a separate --out")
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/fit.jsonl")
     ap.add_argument("--work", type=Path, default=REPO / "var/bench", help="registrations and vertex caches")
+    ap.add_argument("--view", default=None,
+                    help="fit through another camera: full:R (the same framing at R px) or face:R (a crop on the "
+                         "face at R px); bench/views.py; use a separate --out")
     ap.add_argument("--save-targets", type=Path, default=None, help="write every target frame as PNG here")
     a = ap.parse_args(argv)
     a.rigs = (a.rigs or ("sample" if a.quick else "sample,kaiju,godette")).split(",")
@@ -293,6 +318,13 @@ def parse_args(argv):
     a.random = a.random if a.random is not None else (2 if a.quick else 6)
     a.budget = Budget(renders=a.budget_renders or (40 if a.quick else 300),
                       seconds=a.budget_seconds or (20.0 if a.quick else 120.0))
+    if a.view:
+        try:
+            views.parse(a.view)
+        except ValueError as e:
+            ap.error(str(e))
+        if a.start == "encoder":
+            ap.error("--view fits start from neutral (the start encoder sees the registration's camera)")
     for bad in [r for r in a.rigs if r not in targets.RIGS] + [k for k in a.kinds if k not in KINDS]:
         ap.error(f"unknown rig or kind {bad!r}")
     return a

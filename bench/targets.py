@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import struct
 import subprocess
@@ -124,7 +125,7 @@ def face_set(reg_dir: Path, poses: list[Pose], cache: Path, all_vertices: bool =
         cache.mkdir(parents=True, exist_ok=True)
         src = out.with_suffix(".json")
         src.write_text(doc)
-        tmp = out.with_name(out.stem + ".part.npz")
+        tmp = out.with_name(f"{out.stem}.{os.getpid()}.part.npz")  # concurrent runs each write their own
         _run([BIN / "python", "-m", "rigfit_renderer.metric", reg_dir, src, tmp, *(["--all"] if all_vertices else [])],
              timeout=600)
         tmp.replace(out)

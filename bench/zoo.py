@@ -127,6 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=REPO / "var/zoo")
     ap.add_argument("--renderer", choices=("auto", "workbench"), default=None,
                     help="rigfit register --renderer for every rig (give each its own --work: registrations are cached)")
+    ap.add_argument("--view", default=None, help="bench/fit.py --view for every fit (use a separate --out)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     if a.renderer:
@@ -164,6 +165,8 @@ def main(argv=None) -> int:
                 argv_fit += ["--expressions", expressions]
             if a.method_options:
                 argv_fit += ["--method-options", a.method_options]
+            if a.view:
+                argv_fit += ["--view", a.view]
             if a.quick:
                 argv_fit.append("--quick")
             try:

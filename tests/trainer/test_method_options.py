@@ -55,3 +55,20 @@ def test_build_method_names_the_method_and_passes_the_context(tmp_path):
         build_method("flow", {"passes": 0}, None)
     ctx = object()
     assert build_method("flow", {"passes": 2}, ctx).ctx is ctx
+
+
+def test_flow_pixel_lengths_follow_the_resolution():
+    """Pixel options are pixels of a 256-pixel frame: at 512 each length doubles and the prior (per px^2 of
+    residual) quadruples, options given or defaulted alike; an option that is off stays off; 256 is unchanged."""
+    from rigfit_trainer.methods.flow_options import PIXEL_OPTIONS
+
+    given = FlowOptions.parse({"huber": 2.0, "fb_tol": None})
+    assert given.at_resolution(256) is given
+    at512 = given.at_resolution(512)
+    for name in PIXEL_OPTIONS:
+        want = None if getattr(given, name) is None else 2 * getattr(given, name)
+        assert getattr(at512, name) == pytest.approx(want) if want is not None else getattr(at512, name) is None
+    assert at512.huber == pytest.approx(4.0) and at512.fb_tol is None
+    assert at512.prior == pytest.approx(4 * given.prior)
+    assert at512.passes == given.passes and at512.head_sim_prior == given.head_sim_prior
+    assert at512.model_fields_set >= {"huber"} and given.at_resolution(128).blur == pytest.approx(given.blur / 2)

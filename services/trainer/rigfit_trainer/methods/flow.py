@@ -7,7 +7,7 @@ Needs the registration's rig model (`rig_model.npz` with registration.json `rig_
 control rig `channel_model.npz` with `rig_model.kind` "linear" / "quadratic"), found through the registration
 context (methods.base.RegContext; pipeline.build_method passes it). Without a context, or for a rig with
 neither, the method refuses with ValueError (use "approximator").
-Options: methods/flow_options.py (FlowOptions).
+Options: methods/flow_options.py (FlowOptions; pixel lengths are of a 256-pixel frame, scaled to the registration's).
 
 State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
 (p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
@@ -92,7 +92,8 @@ class Method:
     name = "flow"
 
     def __init__(self, ctx: RegContext | None = None, **options):
-        self.options = FlowOptions.parse(options)
+        self.given = FlowOptions.parse(options)  # pixel lengths of a 256-pixel frame (flow_options)
+        self.options = self.given  # what a fit uses: `given` at the registration's resolution
         self.ctx = ctx
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
 
@@ -241,8 +242,8 @@ class Method:
     def fit(self, target: np.ndarray, space: ControlSpace, render: RenderFn, budget: Budget,
             init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
             stop: threading.Event | None = None) -> FitResult:
-        o = self.options
         s = setup_for(self.ctx, space)
+        o = self.options = self.given.at_resolution(max(s.camera["resolution"]))
         goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
@@ -279,7 +280,7 @@ class Method:
     def _keep_start_fraction(self, s: FlowSetup) -> float:
         """`keep_start` as given; not given: 0 on the exact LBS model, CHANNEL_KEEP_START on a control rig's
         channel model (its many redundant controls explain a damaged frame's noise: docs/control_rigs.md)."""
-        if "keep_start" in self.options.model_fields_set or getattr(s, "kind", "lbs") == "lbs":
+        if "keep_start" in self.given.model_fields_set or getattr(s, "kind", "lbs") == "lbs":
             return float(self.options.keep_start)
         return CHANNEL_KEEP_START
 

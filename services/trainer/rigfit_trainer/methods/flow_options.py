@@ -2,6 +2,10 @@
 parsed once when the method is built (MethodOptions.parse: unknown names and bad values are one-line
 ValueErrors). What each option does: rigfit_trainer.methods.flow's docstring; the measurements behind the
 defaults: docs/fitting.md ("flow").
+
+Lengths in pixels (PIXEL_OPTIONS) are pixels of a REFERENCE_PX-pixel frame, the default registration's; a fit
+at another resolution uses `at_resolution`'s copy, so one option means the same share of the frame at any
+resolution (`prior`, per px^2 of residual, by the square).
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ from pydantic import Field
 from rigfit_trainer.methods.base import MethodOptions, WholeInt
 
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
+REFERENCE_PX = 256  # the frame size (larger side) that the pixel options are given in
+PIXEL_OPTIONS = ("huber", "blur", "fb_tol", "vis_cell", "tensor_sigma", "stab_min_px", "frame_tol")
 
 
 class FlowOptions(MethodOptions):
@@ -43,6 +49,14 @@ class FlowOptions(MethodOptions):
     frame_tol: float = Field(0.75, ge=0)  # px: a point agrees with a shift when its flow is this close to it
     keep_start: float = Field(0.0, ge=0)  # from neutral: a fit explaining less than this share more: the start
     prealign: float = Field(0.5, ge=0)  # below this share of visible solve points with a usable flow: align first
+
+    def at_resolution(self, size: int) -> FlowOptions:
+        """These options for a frame whose larger side is `size` pixels (module docstring); self at REFERENCE_PX."""
+        k = float(size) / REFERENCE_PX
+        if k == 1.0:
+            return self
+        scaled = {n: getattr(self, n) * k for n in PIXEL_OPTIONS if getattr(self, n) is not None}
+        return self.model_copy(update={**scaled, "prior": self.prior * k * k})
 
     @property
     def preset(self) -> int:

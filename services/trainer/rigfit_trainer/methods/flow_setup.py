@@ -150,7 +150,8 @@ def setup_for(ctx, space: ControlSpace) -> FlowSetup:
                if kind is None else f"{npz.name} is missing (register again)")
         raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
                          f"rig_model.exact) or a control rig's channel model: {why}: use approximator")
-    key = (str(folder.resolve()), kind, npz.stat().st_mtime_ns, tuple(space.names),
+    camera = ctx.registration.camera.model_dump_json()  # pixels, face centre and scale follow the camera
+    key = (str(folder.resolve()), kind, npz.stat().st_mtime_ns, camera, tuple(space.names),
            space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
     if key not in _CACHE:
         if len(_CACHE) > 4:

@@ -1,0 +1,86 @@
+"""Fitting views for bench/fit.py --view (not a test): the fit sees the target through another camera than the
+registration's, to measure which view fits best (docs/fitting.md, "The fitting view").
+
+A view spec is `full:R` (the registration's framing at R x R pixels) or `face:R` (a square crop around the
+face's image box, MARGIN times its larger side, at R x R pixels; the face's box: the pixels that some control
+moves, from the registration's impact maps). A view is a folder holding
+the registration's scene.blend and a registration.json whose orthographic camera is moved and narrowed to the
+view; the target frame is resampled into it by the affine map between the two cameras' pixels, edges
+repeated. Everything else of the registration (controls, rig model) is unchanged, so poses fitted in the view
+are scored on the registration's own camera.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+MARGIN = 1.6  # the face crop's side / the face vertices' larger image extent (room for head motion)
+
+
+def parse(spec: str) -> tuple[str, int]:
+    kind, _, size = spec.partition(":")
+    if kind not in ("full", "face") or not size.isdigit() or not 32 <= int(size) <= 2048:
+        raise ValueError(f"view {spec!r}: full:R or face:R with R pixels in 32-2048")
+    return kind, int(size)
+
+
+def face_box(reg_dir: Path) -> np.ndarray:
+    """(2, 2) [[x0, y0], [x1, y1]] registration pixels (corner origin) that the impact maps mark as moved
+    (above 5% of their strongest value); the whole frame if there are none."""
+    acc = None
+    for f in sorted((reg_dir / "impact").rglob("*.png")):
+        a = np.asarray(Image.open(f).convert("L"), np.float32)
+        acc = a if acc is None else np.maximum(acc, a)
+    if acc is None or acc.max() <= 0:
+        w, h = json.loads((reg_dir / "registration.json").read_text())["camera"]["resolution"]
+        return np.array([[0.0, 0.0], [w, h]])
+    ys, xs = np.nonzero(acc > 0.05 * acc.max())
+    return np.array([[xs.min(), ys.min()], [xs.max() + 1.0, ys.max() + 1.0]])
+
+
+def view_camera(camera: dict, spec: str, box: np.ndarray) -> tuple[dict, np.ndarray]:
+    """(the view's camera, (2, 3) affine from registration pixels to view pixels, both with (0, 0) the top-left
+    corner). camera: registration.json's (ORTHO); box: face_box's."""
+    if camera["type"] != "ORTHO":
+        raise ValueError("views need an orthographic registration camera")
+    kind, size = parse(spec)
+    w, h = camera["resolution"]
+    if kind == "full":
+        cx, cy, side = w / 2, h / 2, float(max(w, h))
+    else:
+        lo, hi = box
+        (cx, cy), side = (lo + hi) / 2, float(max(hi - lo)) * MARGIN
+    s = camera["ortho_scale"] / max(w, h)  # metres per registration pixel
+    m = np.asarray(camera["matrix_world"], np.float64)
+    m[:3, 3] += m[:3, 0] * (cx - w / 2) * s + m[:3, 1] * (h / 2 - cy) * s
+    k = size / side
+    affine = np.array([[k, 0.0, -k * (cx - side / 2)], [0.0, k, -k * (cy - side / 2)]])
+    view = {**camera, "matrix_world": m.tolist(), "ortho_scale": side * s, "resolution": [size, size]}
+    return view, affine
+
+
+def make_view(reg_dir: Path, spec: str, out: Path) -> tuple[Path, dict, np.ndarray]:
+    """The view's folder `out` (registration.json + a link to scene.blend), its camera and affine."""
+    doc = json.loads((reg_dir / "registration.json").read_text())
+    camera, affine = view_camera(doc["camera"], spec, face_box(reg_dir))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "registration.json").write_text(json.dumps({**doc, "camera": camera}))
+    blend = out / "scene.blend"
+    if not blend.exists():
+        os.link(reg_dir / "scene.blend", blend)
+    return out, camera, affine
+
+
+def to_view(img: np.ndarray, affine: np.ndarray, camera: dict) -> np.ndarray:
+    """(H, W, 3) frame in registration pixels -> the same seen in the view (bilinear, edges repeated)."""
+    a = affine.copy()
+    a[:, 2] += 0.5 * (a[0, 0] - 1.0)  # corner-origin pixels -> cv2's centre-origin pixels
+    if a[0, 0] < 1.0:  # shrinking: low-pass first, as a resize with area averaging would
+        img = cv2.GaussianBlur(img, (0, 0), 0.5 / a[0, 0])
+    w, h = camera["resolution"]
+    return cv2.warpAffine(img, a.astype(np.float64), (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
