@@ -236,7 +236,10 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
     if run.encoder is not None:  # --start encoder: as rigfit fit starts a first frame (timed with the fit)
         init = start_point(run.space, render, target, None, run.neutral_img(), run.encoder)
         extra = 1
-    m = build_method(method, dict(run.args.method_options), run.fit_ctx)
+    options = dict(run.args.method_options)
+    if run.view is not None:  # flow's pixel options as in the registration's frame (bench/views.py)
+        options = views.method_options(method, options, run.view[2], run.view[1], max(run.reg.camera.resolution))
+    m = build_method(method, options, run.fit_ctx)
     res = m.fit(target, run.space, render, budget, init=init)
     return {"start_gain": getattr(m, "start_gain", None),
             "pose": run.space.to_pose(res.u), "seconds": time.monotonic() - t0, "renders": int(res.renders) + extra,

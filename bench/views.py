@@ -7,7 +7,9 @@ moves, from the registration's impact maps). A view is a folder holding
 the registration's scene.blend and a registration.json whose orthographic camera is moved and narrowed to the
 view; the target frame is resampled into it by the affine map between the two cameras' pixels, edges
 repeated. Everything else of the registration (controls, rig model) is unchanged, so poses fitted in the view
-are scored on the registration's own camera.
+are scored on the registration's own camera. Flow's pixel options keep their meaning in the registration's
+frame (`method_options`): a fit at R pixels scales them by R / 256 itself; a crop's magnification on top of
+that is applied here.
 """
 from __future__ import annotations
 
@@ -74,6 +76,18 @@ def make_view(reg_dir: Path, spec: str, out: Path) -> tuple[Path, dict, np.ndarr
     if not blend.exists():
         os.link(reg_dir / "scene.blend", blend)
     return out, camera, affine
+
+
+def method_options(method: str, options: dict, affine: np.ndarray, camera: dict, reg_size: int) -> dict:
+    """`options` for a fit in the view: flow's pixel options (and prior) scaled by the view's magnification
+    beyond its resolution (affine[0, 0] view pixels per registration pixel, over camera size / reg_size)."""
+    k = float(affine[0, 0]) * reg_size / max(camera["resolution"])
+    if method != "flow" or abs(k - 1.0) < 1e-9:
+        return options
+    from rigfit_trainer.methods.flow_options import PIXEL_OPTIONS, REFERENCE_PX, FlowOptions
+
+    o = FlowOptions.parse(options).at_resolution(k * REFERENCE_PX)
+    return {**options, **{n: getattr(o, n) for n in (*PIXEL_OPTIONS, "prior")}}
 
 
 def to_view(img: np.ndarray, affine: np.ndarray, camera: dict) -> np.ndarray:

@@ -50,7 +50,7 @@ class FlowOptions(MethodOptions):
     keep_start: float = Field(0.0, ge=0)  # from neutral: a fit explaining less than this share more: the start
     prealign: float = Field(0.5, ge=0)  # below this share of visible solve points with a usable flow: align first
 
-    def at_resolution(self, size: int) -> FlowOptions:
+    def at_resolution(self, size: float) -> FlowOptions:
         """These options for a frame whose larger side is `size` pixels (module docstring); self at REFERENCE_PX."""
         k = float(size) / REFERENCE_PX
         if k == 1.0:
