@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -36,7 +37,8 @@ def face_box(reg_dir: Path) -> np.ndarray:
     (above 5% of their strongest value); the whole frame if there are none."""
     acc = None
     for f in sorted((reg_dir / "impact").rglob("*.png")):
-        a = np.asarray(Image.open(f).convert("L"), np.float32)
+        a = np.asarray(Image.open(f), np.float32)  # 16-bit weights (convert("L") would clip them at 255)
+        a = a if a.ndim == 2 else a[..., :3].max(axis=-1)
         acc = a if acc is None else np.maximum(acc, a)
     if acc is None or acc.max() <= 0:
         w, h = json.loads((reg_dir / "registration.json").read_text())["camera"]["resolution"]
@@ -54,9 +56,10 @@ def view_camera(camera: dict, spec: str, box: np.ndarray) -> tuple[dict, np.ndar
     w, h = camera["resolution"]
     if kind == "full":
         cx, cy, side = w / 2, h / 2, float(max(w, h))
-    else:
+    else:  # kept inside the frame where it fits: the target has nothing to show beyond its edge
         lo, hi = box
-        (cx, cy), side = (lo + hi) / 2, float(max(hi - lo)) * MARGIN
+        (cx, cy), side = (lo + hi) / 2, min(float(max(hi - lo)) * MARGIN, float(min(w, h)))
+        cx, cy = np.clip(cx, side / 2, w - side / 2), np.clip(cy, side / 2, h - side / 2)
     s = camera["ortho_scale"] / max(w, h)  # metres per registration pixel
     m = np.asarray(camera["matrix_world"], np.float64)
     m[:3, 3] += m[:3, 0] * (cx - w / 2) * s + m[:3, 1] * (h / 2 - cy) * s
@@ -72,9 +75,13 @@ def make_view(reg_dir: Path, spec: str, out: Path) -> tuple[Path, dict, np.ndarr
     camera, affine = view_camera(doc["camera"], spec, face_box(reg_dir))
     out.mkdir(parents=True, exist_ok=True)
     (out / "registration.json").write_text(json.dumps({**doc, "camera": camera}))
-    blend = out / "scene.blend"
-    if not blend.exists():
-        os.link(reg_dir / "scene.blend", blend)
+    blend, source = out / "scene.blend", reg_dir / "scene.blend"
+    if not (blend.exists() and os.path.samefile(blend, source)):  # a registration made again: link anew
+        blend.unlink(missing_ok=True)
+        try:
+            os.link(source, blend)
+        except OSError:  # another file system
+            shutil.copy2(source, blend)
     return out, camera, affine
 
 
@@ -94,7 +101,7 @@ def to_view(img: np.ndarray, affine: np.ndarray, camera: dict) -> np.ndarray:
     """(H, W, 3) frame in registration pixels -> the same seen in the view (bilinear, edges repeated)."""
     a = affine.copy()
     a[:, 2] += 0.5 * (a[0, 0] - 1.0)  # corner-origin pixels -> cv2's centre-origin pixels
-    if a[0, 0] < 1.0:  # shrinking: low-pass first, as a resize with area averaging would
-        img = cv2.GaussianBlur(img, (0, 0), 0.5 / a[0, 0])
+    if a[0, 0] < 1.0:  # shrinking by f = 1/k: low-pass first (sigma 0.5 sqrt(f^2 - 1), the usual anti-alias)
+        img = cv2.GaussianBlur(img, (0, 0), 0.5 * float(np.sqrt(a[0, 0] ** -2 - 1.0)))
     w, h = camera["resolution"]
     return cv2.warpAffine(img, a.astype(np.float64), (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -52,3 +52,11 @@ def test_flow_pixel_options_follow_a_crop_magnification():
     assert views.method_options("approximator", {}, affine, camera, 256) == {}
     with pytest.raises(ValueError, match="full:R or face:R"):
         views.parse("tight:256")
+
+
+def test_a_face_crop_stays_inside_the_frame():
+    near_edge = np.array([[200.0, 10.0], [250.0, 70.0]])  # 1.6 x 60 = 96 px: it would run past x = 256
+    camera, affine = views.view_camera(CAMERA, "face:256", near_edge)
+    corners = (np.array([[0.0, 0.0], [256.0, 256.0]]) - affine[:, 2]) / affine[0, 0]  # view corners, frame px
+    assert corners.min() >= -1e-9 and corners.max() <= 256 + 1e-9
+    assert corners[1, 0] - corners[0, 0] == pytest.approx(96.0)

@@ -1,8 +1,9 @@
-"""Head by structure (pure Python): the bone that carries a compact group of weighted bones."""
+"""Head by structure (pure Python): the bone that carries the bones named like face parts, else the bone that
+carries a compact group of weighted bones."""
 import pytest
 
 from rigfit_renderer.naming import BoneTree
-from rigfit_renderer.structure import NoHeadStructure, head_by_structure
+from rigfit_renderer.structure import NoHeadStructure, head_by_face_parts, head_by_structure
 
 
 def _body(face: int, fingers: int):
@@ -38,3 +39,30 @@ def test_no_weighted_group_is_no_head():
     tree = BoneTree({"root": None, "a": "root"})
     with pytest.raises(NoHeadStructure):
         head_by_structure(tree, {"a"}, lambda b: 0.1, 1.0)
+
+
+def _creature():
+    """kaiju's shape with its head renamed: a long spine, hands of 7 bones, a head of 3 face bones."""
+    parent = {"root": None, "Hips": "root", "Tail": "Hips", "Spine_1": "Hips", "Spine_2": "Spine_1",
+              "Spine_3": "Spine_2", "Spine_4": "Spine_3", "bone_000": "Spine_4", "Nose": "bone_000",
+              "Chin": "bone_000", "Chin_Tip": "Chin"}
+    for s in "LR":
+        parent.update({f"Shoulder_{s}": "Spine_2", f"Hand_{s}": f"Shoulder_{s}",
+                       **{f"Finger{i}_{s}": f"Hand_{s}" for i in range(6)}})
+    return BoneTree(parent), set(parent) - {"root"}
+
+
+def test_a_creature_with_few_face_bones_has_its_head_found_by_their_names():
+    tree, weighted = _creature()
+    assert head_by_face_parts(tree, weighted) == "bone_000"  # Chin carries Chin_Tip but is a part itself
+    assert head_by_structure(tree, weighted, lambda b: 0.4, 1.0) != "bone_000"  # what the count rule took
+
+
+def test_a_stray_part_elsewhere_is_outvoted_and_too_few_parts_decide_nothing():
+    tree, weighted = _creature()
+    tree.parent.update({"Mouth_L": "bone_000", "Brow_L": "bone_000", "Eye_target": "root"})
+    weighted |= {"Mouth_L", "Brow_L", "Eye_target"}
+    assert head_by_face_parts(tree, weighted) == "bone_000"  # 5 of 6 parts below it
+    lone = BoneTree({"root": None, "spine": "root", "head_x": "spine", "jaw": "head_x", "arm": "spine"})
+    assert head_by_face_parts(lone, {"jaw", "arm"}) is None  # one part: no evidence
+    assert head_by_face_parts(BoneTree({"root": None, "forearm": "root", "spear": "root"}), {"forearm", "spear"}) is None

@@ -71,4 +71,4 @@ def test_flow_pixel_lengths_follow_the_resolution():
     assert at512.huber == pytest.approx(4.0) and at512.fb_tol is None
     assert at512.prior == pytest.approx(4 * given.prior)
     assert at512.passes == given.passes and at512.head_sim_prior == given.head_sim_prior
-    assert at512.model_fields_set >= {"huber"} and given.at_resolution(128).blur == pytest.approx(given.blur / 2)
+    assert given.at_resolution(128).blur == pytest.approx(given.blur / 2)

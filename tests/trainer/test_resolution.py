@@ -2,9 +2,10 @@
 
 rocketbox_f01 (bundled; a small face in its frame, a skin pattern) registered at 256 and the same registration
 at 512 pixels (registration.json's camera with resolution 512 x 512: what `rigfit register --resolution 512`
-makes, the framing being resolution-free). The target: the jaw turned 9.5 degrees with the head moved, as the
-zoo's `jaw-medium` GT. Flow's pixel options were fixed pixels: at 512 the fit returned neutral plus a wrong
-head (ratio2d 0.38 against 0.01 at 256, bench/zoo.py --view full:512); now both are below 0.1.
+makes, the framing being resolution-free; the image path stays the one chosen at 256). The target: the jaw
+turned 9.5 degrees with the head moved, as the zoo's `jaw-medium` GT. Flow's pixel options were fixed pixels:
+at 512 the fit returned the start with a wrong head (ratio2d 0.39 against 0.015 at 256); now both are below
+0.05.
 """
 
 from __future__ import annotations
@@ -67,4 +68,4 @@ def test_a_512_pixel_registration_fits_as_the_256_one(registered, tmp_path):
         work.mkdir()
         ratios[size] = fit_ratio(folder if size == 256 else at_resolution(folder, work / "reg", size), work)
     print(f"ratio2d by resolution: {ratios}")
-    assert ratios[256] < 0.1 and ratios[512] < 0.1, ratios
+    assert ratios[256] < 0.05 and ratios[512] < 0.05, ratios

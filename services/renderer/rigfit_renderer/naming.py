@@ -118,6 +118,9 @@ _EXCLUDE_RULES: tuple[tuple[str, re.Pattern[str]], ...] = (
     ("tongue bone", re.compile(r"tongue")),
     ("teeth bone", re.compile(r"teeth|tooth")),
 )
+# parts of a face in bone names (lower case): what the head bone carries when no bone is named like a head
+FACE_PART_RE = re.compile(r"jaw|chin|nose|nostril|lip|mouth|brow|lid|eye|cheek|(?<![a-z])ear|tongue|teeth|tooth|"
+                          r"lash|pupil|mandible")
 _MECHANISM_RE = re.compile(r"^(mch|org)[-_.]", re.IGNORECASE)
 
 

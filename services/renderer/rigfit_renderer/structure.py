@@ -1,6 +1,12 @@
 """Finding the head bone by structure when no bone is named like one (pure Python, no bpy).
 
-The head is where a rig keeps its face bones: the bone with the most weighted bones in its subtree (itself
+First by the face's parts (`head_by_face_parts`): where bones are named like parts of a face (jaw, chin, nose,
+lips, lids, brows, eyes, ...), the head is the deepest bone whose subtree holds nearly all of them, or above
+it the first bone not named like a part (a jaw carrying its chin is not the head). A creature with three
+face bones and two five-fingered hands, or a long body whose spine is "compact", defeats the count rule
+below; face-part names do not. A stray part elsewhere (an eye target under the root) is outvoted.
+
+Else by count (`head_by_structure`): the head is where a rig keeps its face bones: the bone with the most weighted bones in its subtree (itself
 included) whose subtree deforms a compact part of the body (a hand has many bones too, but fewer than a face
 with a few lids, lips and brows; an ancestor such as the chest also carries the arms, so what it deforms is
 not compact). Of that bone and the bones below it that hold nearly all of those (the neck above the head holds
@@ -12,8 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from .naming import BoneTree
+from .naming import FACE_PART_RE, BoneTree
 
+MIN_PARTS = 2  # fewer bones named like face parts: no evidence, the count rule decides
+PARTS_HELD = 0.8  # the head's subtree holds at least this share of them
 COMPACT = 0.5  # a subtree's deformed vertices span at most this share of the whole body's extent
 NEARLY_ALL = 0.9  # a deeper bone holding this share of the best count wins over its ancestor
 MIN_WEIGHTED = 3  # fewer weighted bones below: no face to find
@@ -34,3 +42,21 @@ def head_by_structure(tree: BoneTree, weighted: set[str], extent: Callable[[str]
     top = max(compact, key=lambda b: (counts[b], -len(tree.ancestors(b))))
     near = [b for b in compact if (b == top or top in tree.ancestors(b)) and counts[b] >= NEARLY_ALL * counts[top]]
     return max(near, key=lambda b: len(tree.ancestors(b)))
+
+
+def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
+    """The head by the face's parts (module docstring), or None with fewer than MIN_PARTS such bones that
+    deform something (themselves or below them)."""
+    parts = [b for b in tree.parent if FACE_PART_RE.search(b.lower())
+             and (b in weighted or any(d in weighted for d in tree.descendants(b)))]
+    if len(parts) < MIN_PARTS:
+        return None
+    held: dict[str, int] = {}
+    for b in parts:
+        for a in [b, *tree.ancestors(b)]:
+            held[a] = held.get(a, 0) + 1
+    enough = [b for b, n in held.items() if n >= PARTS_HELD * len(parts)]
+    head = max(enough, key=lambda b: len(tree.ancestors(b)))
+    while FACE_PART_RE.search(head.lower()) and tree.parent.get(head) is not None:
+        head = tree.parent[head]
+    return head
