@@ -71,3 +71,28 @@ def test_missing_textures_render_as_untextured_with_file_names_only(variant):
     warning = next(w for w in reg["warnings"] if "image texture(s) not found" in w)
     assert "/" not in warning.split(":", 1)[1].split("(")[0], warning  # file names, no folder
     assert not any("could not be packed" in w for w in reg["warnings"]), reg["warnings"]
+
+
+SHARE_MATERIAL = """
+import sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+skinned = [o for o in bpy.data.objects if o.type == "MESH" and o.find_armature() and o.material_slots]
+textured = next(m for o in skinned for s in o.material_slots if (m := s.material) and m.use_nodes
+                and any(n.type == "TEX_IMAGE" and n.image for n in m.node_tree.nodes))
+for o in skinned[:2]:  # two meshes show one material whose image is missing
+    for s in o.material_slots:
+        s.material = textured
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
+"""
+
+
+def test_a_missing_texture_in_a_material_that_meshes_share_is_dropped_once(tmp_path):
+    """A material shared by meshes (an FBX round trip, sumerian_cristine) held the same image node twice: the
+    second visit found it already dropped and registration failed with an AttributeError."""
+    no_tex = tmp_path / "godette-no_textures.blend"
+    run_python(["-m", "rigfit_renderer.variants", RIG_FILES["godette"], "no_textures", no_tex], timeout=300)
+    shared = tmp_path / "godette-shared.blend"
+    run_python(["-c", SHARE_MATERIAL, no_tex, shared], timeout=300)
+    reg = _register(shared, tmp_path / "reg")
+    assert any("image texture(s) not found" in w for w in reg["warnings"]), reg["warnings"]

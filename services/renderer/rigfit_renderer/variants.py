@@ -28,7 +28,7 @@ from pathlib import Path
 import bpy
 import mathutils
 
-from . import naming
+from . import naming, structure
 from .importer import import_rig
 from .rigdata import bone_tree, mesh_weights
 
@@ -80,7 +80,12 @@ def _parent_empty(arm, meshes) -> None:
 def _face_bones(arm, meshes) -> tuple[str, list[str]]:
     tree = bone_tree(arm)
     weighted = {b for mw in mesh_weights(arm, meshes) for i, b in enumerate(mw.bones) if mw.weights[:, i].max() > 0}
-    head = naming.detect_head_bone(tree, weighted)
+    try:
+        head = naming.detect_head_bone(tree, weighted)
+    except naming.HeadBoneNotFound:  # a rig without a head name: as registration finds its head first
+        head = structure.head_by_face_parts(tree, weighted)
+        if head is None:
+            raise
     return head, [b for b in tree.descendants(head) if b in weighted and not naming.name_exclusion(b)]
 
 
