@@ -42,27 +42,43 @@ def test_no_weighted_group_is_no_head():
 
 
 def _creature():
-    """kaiju's shape with its head renamed: a long spine, hands of 7 bones, a head of 3 face bones."""
+    """kaiju's shape with its head renamed: a long spine, hands of 7 bones, a head of 3 face bones; `extent`:
+    what a bone's subtree deforms (the body is 1.0 across, the head 0.15)."""
     parent = {"root": None, "Hips": "root", "Tail": "Hips", "Spine_1": "Hips", "Spine_2": "Spine_1",
               "Spine_3": "Spine_2", "Spine_4": "Spine_3", "bone_000": "Spine_4", "Nose": "bone_000",
               "Chin": "bone_000", "Chin_Tip": "Chin"}
     for s in "LR":
         parent.update({f"Shoulder_{s}": "Spine_2", f"Hand_{s}": f"Shoulder_{s}",
                        **{f"Finger{i}_{s}": f"Hand_{s}" for i in range(6)}})
-    return BoneTree(parent), set(parent) - {"root"}
+    sizes = {"root": 1.0, "Hips": 1.0, "Tail": 0.6, "Spine_1": 0.45, "Spine_2": 0.45, "Spine_3": 0.2, "Spine_4": 0.18}
+    return BoneTree(parent), set(parent) - {"root"}, (lambda b: sizes.get(b, 0.15))
 
 
 def test_a_creature_with_few_face_bones_has_its_head_found_by_their_names():
-    tree, weighted = _creature()
-    assert head_by_face_parts(tree, weighted) == "bone_000"  # Chin carries Chin_Tip but is a part itself
-    assert head_by_structure(tree, weighted, lambda b: 0.4, 1.0) != "bone_000"  # what the count rule took
+    tree, weighted, extent = _creature()
+    assert head_by_face_parts(tree, weighted) == "bone_000"  # Chin carries Chin_Tip: a part itself
+    assert head_by_structure(tree, weighted, extent, 1.0) != "bone_000"  # what the count rule took
 
 
-def test_a_stray_part_elsewhere_is_outvoted_and_too_few_parts_decide_nothing():
-    tree, weighted = _creature()
+def test_a_stray_part_elsewhere_is_outvoted_or_decides_nothing():
+    tree, weighted, extent = _creature()
     tree.parent.update({"Mouth_L": "bone_000", "Brow_L": "bone_000", "Eye_target": "root"})
     weighted |= {"Mouth_L", "Brow_L", "Eye_target"}
     assert head_by_face_parts(tree, weighted) == "bone_000"  # 5 of 6 parts below it
+    tree.parent.update({"EarRing_L": "Hips", "Cheek_Butt": "Hips"})  # now only the root holds 80% of them
+    weighted |= {"EarRing_L", "Cheek_Butt"}
+    assert head_by_face_parts(tree, weighted) is None  # Hips, the deepest holding them, carries the whole rig
+    tree.parent.update({"EarRing_L": None, "Cheek_Butt": None, "Eye_target": None})  # parts in four trees
+    assert head_by_face_parts(tree, weighted) is None
+
+
+def test_an_unweighted_group_of_face_bones_is_not_the_head_and_too_few_parts_decide_nothing():
+    tree, weighted, extent = _creature()
+    for b in ("Nose", "Chin"):
+        tree.parent[b] = "FaceGroup"
+    tree.parent["FaceGroup"] = "bone_000"
+    assert head_by_face_parts(tree, weighted) == "bone_000"  # FaceGroup deforms nothing itself
     lone = BoneTree({"root": None, "spine": "root", "head_x": "spine", "jaw": "head_x", "arm": "spine"})
     assert head_by_face_parts(lone, {"jaw", "arm"}) is None  # one part: no evidence
-    assert head_by_face_parts(BoneTree({"root": None, "forearm": "root", "spear": "root"}), {"forearm", "spear"}) is None
+    words = BoneTree({"root": None, "forearm": "root", "spear": "root"})
+    assert head_by_face_parts(words, {"forearm", "spear"}) is None

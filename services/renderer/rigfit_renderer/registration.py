@@ -169,8 +169,8 @@ def _head_by_name_or_structure(rig: Loaded) -> str:
 
     try:
         size = float(np.ptp(base, axis=0).max()) if len(base) else 0.0
-        head = structure.head_by_face_parts(tree, weighted) or structure.head_by_structure(tree, weighted, extent,
-                                                                                             size)
+        head = (structure.head_by_face_parts(tree, weighted)
+                or structure.head_by_structure(tree, weighted, extent, size))
     except structure.NoHeadStructure:
         raise RegistrationError(
             "no head bone found by name (tried head, Head, mHead, DEF-head, DEF-spine.006, mixamorig:Head, "

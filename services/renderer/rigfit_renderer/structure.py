@@ -1,24 +1,26 @@
 """Finding the head bone by structure when no bone is named like one (pure Python, no bpy).
 
-First by the face's parts (`head_by_face_parts`): where bones are named like parts of a face (jaw, chin, nose,
-lips, lids, brows, eyes, ...), the head is the deepest bone whose subtree holds nearly all of them, or above
-it the first bone not named like a part (a jaw carrying its chin is not the head). A creature with three
-face bones and two five-fingered hands, or a long body whose spine is "compact", defeats the count rule
-below; face-part names do not. A stray part elsewhere (an eye target under the root) is outvoted.
+First by the face's parts (`head_by_face_parts`): where deforming, non-mechanism bones are named like parts
+of a face (jaw, chin, nose, lips, lids, brows, eyes, ...), the head is the deepest bone whose subtree holds
+nearly all of them, or above it the first weighted bone not named like a part (a jaw carrying its chin, or
+an unweighted group of face bones, is not the head), unless that bone carries nearly every weighted bone of
+the rig (stray parts, such as an eye target under the root, must not make the root the head; a bust is left
+to the count rule). A creature with three face bones and two five-fingered hands, or a long body whose spine
+is "compact", defeats the count rule below; face-part names do not.
 
-Else by count (`head_by_structure`): the head is where a rig keeps its face bones: the bone with the most weighted bones in its subtree (itself
-included) whose subtree deforms a compact part of the body (a hand has many bones too, but fewer than a face
-with a few lids, lips and brows; an ancestor such as the chest also carries the arms, so what it deforms is
-not compact). Of that bone and the bones below it that hold nearly all of those (the neck above the head holds
-them too), the deepest one wins. A bust (the mesh is the head) has no compact subtree: there the same rule
-runs over every bone.
+Else by count (`head_by_structure`): the head is where a rig keeps its face bones: the bone with the most weighted
+bones in its subtree (itself included) whose subtree deforms a compact part of the body (a hand has many bones too,
+but fewer than a face with a few lids, lips and brows; an ancestor such as the chest also carries the arms, so what
+it deforms is not compact). Of that bone and the bones below it that hold nearly all of those (the neck above the
+head holds them too), the deepest one wins. A bust (the mesh is the head) has no compact subtree: there the same
+rule runs over every bone.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
-from .naming import FACE_PART_RE, BoneTree
+from .naming import FACE_PART_RE, BoneTree, is_mechanism
 
 MIN_PARTS = 2  # fewer bones named like face parts: no evidence, the count rule decides
 PARTS_HELD = 0.8  # the head's subtree holds at least this share of them
@@ -45,9 +47,9 @@ def head_by_structure(tree: BoneTree, weighted: set[str], extent: Callable[[str]
 
 
 def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
-    """The head by the face's parts (module docstring), or None with fewer than MIN_PARTS such bones that
-    deform something (themselves or below them)."""
-    parts = [b for b in tree.parent if FACE_PART_RE.search(b.lower())
+    """The head by the face's parts (module docstring), or None: fewer than MIN_PARTS such bones, no bone
+    holding PARTS_HELD of them, or one carrying NEARLY_ALL of the weighted bones."""
+    parts = [b for b in tree.parent if FACE_PART_RE.search(b.lower()) and not is_mechanism(b)
              and (b in weighted or any(d in weighted for d in tree.descendants(b)))]
     if len(parts) < MIN_PARTS:
         return None
@@ -56,7 +58,10 @@ def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
         for a in [b, *tree.ancestors(b)]:
             held[a] = held.get(a, 0) + 1
     enough = [b for b, n in held.items() if n >= PARTS_HELD * len(parts)]
+    if not enough:  # the parts are spread over several trees
+        return None
     head = max(enough, key=lambda b: len(tree.ancestors(b)))
-    while FACE_PART_RE.search(head.lower()) and tree.parent.get(head) is not None:
+    while (FACE_PART_RE.search(head.lower()) or head not in weighted) and tree.parent.get(head) is not None:
         head = tree.parent[head]
-    return head
+    carried = sum(1 for d in [head, *tree.descendants(head)] if d in weighted)
+    return head if carried < NEARLY_ALL * len(weighted) else None

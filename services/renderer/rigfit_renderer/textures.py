@@ -33,12 +33,12 @@ def _file_name(img: bpy.types.Image) -> str:
 
 def _image_nodes(meshes: list[str]):
     """Each image texture node with an image, once, of the meshes' materials (meshes and slots share them)."""
-    seen: set[str] = set()
+    seen: set[int] = set()
     for m in meshes:
         for slot in bpy.data.objects[m].material_slots:
             mat = slot.material
-            if mat and mat.use_nodes and mat.node_tree and mat.name not in seen:
-                seen.add(mat.name)
+            if mat and mat.use_nodes and mat.node_tree and mat.as_pointer() not in seen:  # not by name: libraries
+                seen.add(mat.as_pointer())
                 for n in mat.node_tree.nodes:
                     if n.type == "TEX_IMAGE" and n.image is not None:
                         yield n

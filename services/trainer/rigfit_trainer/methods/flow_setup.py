@@ -243,7 +243,7 @@ def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
     try:
-        for level in (max(1.0, lv * scale) for lv in (4, 2, 1)):  # coarse to fine: the translation scales
+        for level in sorted({max(1.0, lv * scale) for lv in (4, 2, 1)}, reverse=True):  # coarse to fine
             sa, sb = (cv2.resize(x, None, fx=1 / level, fy=1 / level, interpolation=cv2.INTER_AREA) for x in (a, b))
             w = warp.copy()
             w[:, 2] /= level
