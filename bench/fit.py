@@ -154,7 +154,7 @@ class RigRun:
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None
         self.fit_ctx, self.view = self.ctx, None  # what methods fit through: the registration, or --view's camera
-        if args.view:
+        if getattr(args, "view", None):  # bench/sequence.py and speed.py build RigRun from their own arguments
             folder, cam, affine = views.make_view(self.reg_dir, args.view, args.work / "view" / name
                                                   / args.view.replace(":", "-"))
             self.view = (folder, cam, affine, None)
