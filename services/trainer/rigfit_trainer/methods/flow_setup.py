@@ -12,6 +12,8 @@ compares), `align_rigid` (ECC alignment of two images, for motions too large for
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -150,7 +152,7 @@ def setup_for(ctx, space: ControlSpace) -> FlowSetup:
                if kind is None else f"{npz.name} is missing (register again)")
         raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
                          f"rig_model.exact) or a control rig's channel model: {why}: use approximator")
-    camera = ctx.registration.camera.model_dump_json()  # pixels, face centre and scale follow the camera
+    camera = json.dumps(ctx.registration.camera.model_dump(), sort_keys=True)  # pixels follow the camera
     key = (str(folder.resolve()), kind, npz.stat().st_mtime_ns, camera, tuple(space.names),
            space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
     if key not in _CACHE:
