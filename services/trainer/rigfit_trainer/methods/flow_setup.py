@@ -13,7 +13,6 @@ compares), `align_rigid` (ECC alignment of two images, for motions too large for
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 import numpy as np
