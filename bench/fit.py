@@ -153,12 +153,12 @@ class RigRun:
         self.gt_faces = targets.face_set(self.reg_dir, [Pose()] + [g.pose for g in self.gts], self.cache,
                                          all_vertices=True)  # pose 0 = neutral, pose i + 1 = GT i
         self._rig, self._clean, self._neutral_img = None, None, None
-        self.fit_ctx, self.view = self.ctx, None  # what methods fit through: the registration, or --view's camera
+        self.fit_ctx, self.view, self._view_rig = self.ctx, None, None  # what methods fit through: the
+        # registration, or --view's camera (views.View, its rig in the pool added at the first render)
         if getattr(args, "view", None):  # bench/sequence.py and speed.py build RigRun from their own arguments
-            folder, cam, affine = views.make_view(self.reg_dir, args.view, args.work / "view" / name
-                                                  / args.view.replace(":", "-"))
-            self.view = (folder, cam, affine, None)
-            camera = type(self.reg.camera).model_validate(cam)
+            self.view = views.make_view(self.reg_dir, args.view, args.work / "view" / name
+                                        / args.view.replace(":", "-"))
+            camera = type(self.reg.camera).model_validate(self.view.camera)
             self.fit_ctx = RegContext(self.reg.model_copy(update={"camera": camera}), self.reg_dir)
         self.encoder = None
         if args.start == "encoder":  # the rig's prepared start encoder (rigfit prepare), trained here if absent
@@ -186,16 +186,15 @@ class RigRun:
     def fit_target(self, i: int, kind: str) -> np.ndarray:
         """Target i as the fit sees it: in the registration's camera, or resampled into --view's."""
         img = self.target(i, kind)
-        return img if self.view is None else views.to_view(img, self.view[2], self.view[1])
+        return img if self.view is None else views.to_view(img, self.view.affine, self.view.camera)
 
     def render_fit(self, poses: list[Pose]) -> list[np.ndarray]:
         """What methods render: the registration's camera, or --view's."""
         if self.view is None:
             return self.render_poses(poses)
-        folder, cam, affine, rig = self.view
-        if rig is None:
-            self.view = (folder, cam, affine, rig := self.pool().add_rig(folder))
-        return self.render_poses(poses, rig)
+        if self._view_rig is None:
+            self._view_rig = self.pool().add_rig(self.view.folder)
+        return self.render_poses(poses, self._view_rig)
 
     def render_poses(self, poses: list[Pose], rig=None) -> list[np.ndarray]:
         """Renders through the pool: <= 256 poses per batch, split over the workers."""
@@ -238,7 +237,8 @@ def fit_one(run: RigRun, method: str, i: int, kind: str, budget: Budget) -> dict
         extra = 1
     options = dict(run.args.method_options)
     if run.view is not None:  # flow's pixel options as in the registration's frame (bench/views.py)
-        options = views.method_options(method, options, run.view[2], run.view[1], max(run.reg.camera.resolution))
+        options = views.method_options(method, options, run.view.affine, run.view.camera,
+                                       max(run.reg.camera.resolution))
     m = build_method(method, options, run.fit_ctx)
     res = m.fit(target, run.space, render, budget, init=init)
     return {"start_gain": getattr(m, "start_gain", None),

@@ -17,12 +17,19 @@ import json
 import os
 import shutil
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 from PIL import Image
 
 MARGIN = 1.6  # the face crop's side / the face vertices' larger image extent (room for head motion)
+
+
+class View(NamedTuple):
+    folder: Path  # registration.json with the view's camera + scene.blend
+    camera: dict  # the view's camera (registration.json's form)
+    affine: np.ndarray  # (2, 3) registration pixels -> view pixels, (0, 0) the top-left corner
 
 
 def parse(spec: str) -> tuple[str, int]:
@@ -69,8 +76,8 @@ def view_camera(camera: dict, spec: str, box: np.ndarray) -> tuple[dict, np.ndar
     return view, affine
 
 
-def make_view(reg_dir: Path, spec: str, out: Path) -> tuple[Path, dict, np.ndarray]:
-    """The view's folder `out` (registration.json + a link to scene.blend), its camera and affine."""
+def make_view(reg_dir: Path, spec: str, out: Path) -> View:
+    """The view in folder `out` (registration.json + a link to scene.blend)."""
     doc = json.loads((reg_dir / "registration.json").read_text())
     camera, affine = view_camera(doc["camera"], spec, face_box(reg_dir))
     out.mkdir(parents=True, exist_ok=True)
@@ -82,7 +89,7 @@ def make_view(reg_dir: Path, spec: str, out: Path) -> tuple[Path, dict, np.ndarr
             os.link(source, blend)
         except OSError:  # another file system
             shutil.copy2(source, blend)
-    return out, camera, affine
+    return View(out, camera, affine)
 
 
 def method_options(method: str, options: dict, affine: np.ndarray, camera: dict, reg_size: int) -> dict:
@@ -91,10 +98,11 @@ def method_options(method: str, options: dict, affine: np.ndarray, camera: dict,
     k = float(affine[0, 0]) * reg_size / max(camera["resolution"])
     if method != "flow" or abs(k - 1.0) < 1e-9:
         return options
-    from rigfit_trainer.methods.flow_options import PIXEL_OPTIONS, REFERENCE_PX, FlowOptions
+    from rigfit_trainer.methods.flow_options import REFERENCE_PX, FlowOptions
 
-    o = FlowOptions.parse(options).at_resolution(k * REFERENCE_PX)
-    return {**options, **{n: getattr(o, n) for n in (*PIXEL_OPTIONS, "prior")}}
+    given = FlowOptions.parse(options)
+    scaled = given.at_resolution(k * REFERENCE_PX)
+    return {**options, **{n: v for n, v in scaled.model_dump().items() if v != getattr(given, n)}}
 
 
 def to_view(img: np.ndarray, affine: np.ndarray, camera: dict) -> np.ndarray:

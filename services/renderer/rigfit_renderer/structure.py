@@ -49,8 +49,8 @@ def head_by_structure(tree: BoneTree, weighted: set[str], extent: Callable[[str]
 def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
     """The head by the face's parts (module docstring), or None: fewer than MIN_PARTS such bones, no bone
     holding PARTS_HELD of them, or one carrying NEARLY_ALL of the weighted bones."""
-    parts = [b for b in tree.parent if FACE_PART_RE.search(b.lower()) and not is_mechanism(b)
-             and (b in weighted or any(d in weighted for d in tree.descendants(b)))]
+    deforming = {a for w in weighted for a in [w, *tree.ancestors(w)]}  # bones with a weighted bone at or below
+    parts = [b for b in deforming if FACE_PART_RE.search(b.lower()) and not is_mechanism(b)]
     if len(parts) < MIN_PARTS:
         return None
     held: dict[str, int] = {}
@@ -63,5 +63,5 @@ def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
     head = max(enough, key=lambda b: len(tree.ancestors(b)))
     while (FACE_PART_RE.search(head.lower()) or head not in weighted) and tree.parent.get(head) is not None:
         head = tree.parent[head]
-    carried = sum(1 for d in [head, *tree.descendants(head)] if d in weighted)
+    carried = sum(1 for w in weighted if w == head or head in tree.ancestors(w))
     return head if carried < NEARLY_ALL * len(weighted) else None

@@ -80,7 +80,7 @@ from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_
                                                 normalised_gray, sample_field, setup_for, similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
-from rigfit_trainer.methods.flow_options import REFERENCE_PX, FlowOptions
+from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
 
@@ -97,7 +97,6 @@ class Method:
         self.options = self.given  # what a fit uses: `given` at the registration's resolution
         self.ctx = ctx
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
-        self._scale, self._octaves = 1.0, 0  # the frame's size over REFERENCE_PX, its whole octaves (fit)
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -119,8 +118,8 @@ class Method:
             a = normalised_gray(view, o.blur)
             b = normalised_gray(target, o.blur)
             dis = cv2.DISOpticalFlow_create(o.preset)
-            if self._octaves:  # the preset's patches are of a 256-pixel frame: start as many octaves coarser
-                dis.setFinestScale(max(0, dis.getFinestScale() + self._octaves))
+            if octaves := int(round(np.log2(s.scale))):  # the preset's patches are of a 256-pixel frame
+                dis.setFinestScale(max(0, dis.getFinestScale() + octaves))  # start as many octaves coarser
             fwd = dis.calc(a, b, None)
             bwd = dis.calc(b, a, None) if o.fb_tol else None
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
@@ -247,10 +246,7 @@ class Method:
             init: np.ndarray | None = None, progress: Callable[[Progress], None] | None = None,
             stop: threading.Event | None = None) -> FitResult:
         s = setup_for(self.ctx, space)
-        size = max(s.camera["resolution"])
-        o = self.options = self.given.at_resolution(size)
-        self._scale = size / REFERENCE_PX
-        self._octaves = int(round(np.log2(self._scale)))
+        o = self.options = self.given.at_resolution(max(s.camera["resolution"]))
         goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
@@ -348,7 +344,7 @@ class Method:
                 with timed("correspond"):  # includes "flow"
                     (idx, goal_px, mats), rigid = self._correspondences(s, cur, cur_sim, cur_view, target)
                 if align and k == 0 and o.prealign > 0 and len(idx) < o.prealign * max(self.last["visible"], 1):
-                    aligned = align_rigid(s, cur_view, target, float(o.blur), self._scale)
+                    aligned = align_rigid(s, cur_view, target, float(o.blur))
                 if len(idx) < 3:
                     return "converged", aligned
                 fit = anchor_fit(s, cur_sim, rigid, o, shift_first=s.has_head)

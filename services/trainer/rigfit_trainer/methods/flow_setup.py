@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigfit_trainer.methods.flow_options import REFERENCE_PX
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import timed
 
@@ -30,6 +31,7 @@ class FlowSetup:
         import torch
 
         self.camera = reg.camera.model_dump()
+        self.scale = max(self.camera["resolution"]) / REFERENCE_PX  # pixel lengths of a 256-pixel frame x this
         if kind == "lbs":
             from rigfit_proto.rig_model import RigModel
             from rigfit_trainer.rig_model import TorchRigModel
@@ -227,24 +229,23 @@ def normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
     return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
 
 
-def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float,
-                scale: float = 1.0) -> np.ndarray | None:
+def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
     """A rigid 2D motion (translation and rotation, as a similarity about s.centre) that moves the view onto
-    the target, by ECC on a pyramid: for motions too large for the flow to follow. None if ECC fails. `scale`:
-    the frame's size over 256 pixels (blur floor and pyramid levels are of a 256-pixel frame)."""
+    the target, by ECC on a pyramid: for motions too large for the flow to follow. None if ECC fails. The blur
+    floor and the pyramid levels are of a 256-pixel frame (x s.scale)."""
     with timed("align"):
-        return _align_rigid(s, view, target, blur, scale)
+        return _align_rigid(s, view, target, blur)
 
 
-def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float, scale: float) -> np.ndarray | None:
+def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
     import cv2
 
-    a = normalised_gray(view, max(blur, 2.0 * scale)).astype(np.float32)
-    b = normalised_gray(target, max(blur, 2.0 * scale)).astype(np.float32)
+    a = normalised_gray(view, max(blur, 2.0 * s.scale)).astype(np.float32)
+    b = normalised_gray(target, max(blur, 2.0 * s.scale)).astype(np.float32)
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
     try:
-        for level in sorted({max(1.0, lv * scale) for lv in (4, 2, 1)}, reverse=True):  # coarse to fine
+        for level in sorted({max(1.0, lv * s.scale) for lv in (4, 2, 1)}, reverse=True):  # coarse to fine
             sa, sb = (cv2.resize(x, None, fx=1 / level, fy=1 / level, interpolation=cv2.INTER_AREA) for x in (a, b))
             w = warp.copy()
             w[:, 2] /= level
