@@ -123,9 +123,9 @@ def face_set(reg_dir: Path, poses: list[Pose], cache: Path, all_vertices: bool =
     out = cache / f"faces-{h.hexdigest()[:20]}.npz"
     if not out.is_file():
         cache.mkdir(parents=True, exist_ok=True)
-        src = out.with_suffix(".json")
+        src = out.with_name(f"{out.stem}.{os.getpid()}.json")  # concurrent runs each write their own
         src.write_text(doc)
-        tmp = out.with_name(f"{out.stem}.{os.getpid()}.part.npz")  # concurrent runs each write their own
+        tmp = out.with_name(f"{out.stem}.{os.getpid()}.part.npz")
         _run([BIN / "python", "-m", "rigfit_renderer.metric", reg_dir, src, tmp, *(["--all"] if all_vertices else [])],
              timeout=600)
         tmp.replace(out)

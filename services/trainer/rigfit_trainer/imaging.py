@@ -17,6 +17,56 @@ def prepare(img: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(gray, (BLUR_KERNEL, BLUR_KERNEL), BLUR_SIGMA)
 
 
+FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, a few px of shift)
+FLAT_SLOPE = 0.5  # levels per px: the reference is "flat" below this slope (after the blur)
+
+
+def match_colour(img: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A colour grade of the whole frame undone: `img` (H, W, 3) uint8 RGB mapped into the colours of
+    `reference` (the same scene, nearly aligned) by a gain and an offset per channel, fitted (least squares,
+    refitted without outliers: what an expression or a head motion changed) on blurred pixels where the
+    reference is flat (a few pixels of misalignment change nothing there) and `img` is neither clipped nor
+    near a clipped pixel. Returns (the mapped image, (2, 3) the range that a reference-coloured image must be
+    clamped to, `clamp`, to lose what the grade's clipping lost in `img`)."""
+    import cv2
+
+    sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
+    f, r = img.astype(np.float32), reference.astype(np.float32)
+    fb, rb = (cv2.GaussianBlur(x, (0, 0), sigma) for x in (f, r))
+    gray = cv2.cvtColor(rb, cv2.COLOR_RGB2GRAY)
+    grad = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1))
+    flat = grad <= 8.0 * FLAT_SLOPE  # Sobel: 8x the slope
+    reach = 2 * int(np.ceil(2.0 * sigma)) + 1  # a blurred pixel this close to a clipped one is not linear in it
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))
+    gain, offset = np.ones(3, np.float32), np.zeros(3, np.float32)  # img = gain * reference + offset
+    bounds = np.array([[0.0] * 3, [255.0] * 3], np.float32)
+    for c in range(3):
+        ok = flat & cv2.erode(((f[..., c] > 0) & (f[..., c] < 255)).astype(np.uint8), kernel).astype(bool)
+        x, y = rb[..., c][ok], fb[..., c][ok]
+        if len(x) < 100 or x.std() < 2.0:
+            continue
+        g, o = np.polyfit(x, y, 1)
+        res = np.abs(y - (g * x + o))
+        keep = res <= 3.0 * 1.4826 * np.median(res) + 1.0
+        if keep.sum() >= 100:
+            g, o = np.polyfit(x[keep], y[keep], 1)
+        if not 0.2 < g < 5.0:
+            continue
+        gain[c], offset[c] = g, o
+        lo, hi = (0.0 - o) / g, (255.0 - o) / g  # the reference's levels the grade clipped
+        bounds[0, c] = max(0.0, lo) if (f[..., c] <= 0).any() else 0.0
+        bounds[1, c] = min(255.0, hi) if (f[..., c] >= 255).any() else 255.0
+    mapped = np.clip(np.rint((f - offset) / gain), bounds[0], bounds[1]).astype(np.uint8)
+    return mapped, bounds
+
+
+def clamp(img: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 clamped per channel to `bounds` (2, 3) (match_colour)."""
+    if not (bounds[0] > 0).any() and not (bounds[1] < 255).any():
+        return img
+    return np.clip(img, np.rint(bounds[0]), np.rint(bounds[1])).astype(np.uint8)
+
+
 def pixel_loss(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two prepared images."""
     return float(np.abs(a - b).mean())

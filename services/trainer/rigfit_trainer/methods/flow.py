@@ -13,6 +13,8 @@ State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a
 (p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
 target: the deepfake's head motion and the few pixels of shift of a damaged frame. The "view" is the render
 at u moved by S; every pixel loss compares the view with the target (so the result is never worse than init).
+The target is first put into the colours of the start's render (imaging.match_colour: a gain and an offset per
+channel, a colour grade of the whole frame), and every view is clipped where that grade clipped the target.
 Each pass:
 
 1. flow: the view and the target go to gray, lightly blurred (`blur` sigma), normalised over the whole
@@ -74,7 +76,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rigfit_trainer.imaging import affine_loss, pixel_loss, prepare
+from rigfit_trainer.imaging import affine_loss, clamp, match_colour, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, huber,
                                                 normalised_gray, sample_field, setup_for, similarity_jacobian, visible)
@@ -247,7 +249,6 @@ class Method:
             stop: threading.Event | None = None) -> FitResult:
         s = setup_for(self.ctx, space)
         o = self.options = self.given.at_resolution(max(s.camera["resolution"]))
-        goal = prepare(target)
         tracker = Tracker(render, budget, stop, progress)
         u0 = start_point(space, init)
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
@@ -256,17 +257,21 @@ class Method:
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
-        start_img = []
+        start_img = tracker.render([u0])  # the start's render: the reference of the target's colours
+        # a colour grade of the whole frame is not the face's: the target in the start's colours, and every
+        # view clipped where the grade clipped the target
+        target, self._bounds = match_colour(target, start_img[0])
+        goal = prepare(target)
+        unused = list(start_img)  # the first view (the start, unmoved) is that render
 
-        def view_of(u, sim):  # (view image, its pixel loss): the render at u moved by the similarity
-            (img,) = tracker.render([u])
-            if not start_img:
-                start_img.append(img)
+        def view_of(u, sim):  # (view image as compared, its pixel loss): the render at u moved by the similarity
+            (img,) = [unused.pop()] if unused else tracker.render([u])
             tracker.iterations += 1
             with timed("loss"):
-                view = s.warp(img, sim)
+                moved = s.warp(img, sim)
+                view = clamp(moved, self._bounds)
                 loss = pixel_loss(prepare(view), goal)
-            tracker.offer(u, loss, view)
+            tracker.offer(u, loss, moved)
             if loss < best["loss"]:  # the similarity of the best fit goes with it
                 best["loss"], self.similarity = loss, sim
             return view, loss
@@ -301,10 +306,10 @@ class Method:
         # the start's own image: later flows see a face that noise may have moved), whichever is closer
         sims = [self.similarity, *self._frame_sims]
         warped = [s.warp(start_img[0], sim) for sim in sims]
-        views = [prepare(w) for w in warped]
+        views = [prepare(clamp(w, self._bounds)) for w in warped]
         losses = [affine_loss(v, goal) for v in views]
         pick = int(np.argmin(losses))
-        start, best = losses[pick], affine_loss(prepare(tracker.best_image), goal)
+        start, best = losses[pick], affine_loss(prepare(clamp(tracker.best_image, self._bounds)), goal)
         self.start_gain = float((start - best) / max(start, 1e-12))
         if not warm and self.start_gain < self._keep_start_fraction(s):
             tracker.best_u, tracker.best_image = np.array(u0, copy=True), warped[pick]

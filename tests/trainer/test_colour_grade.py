@@ -1,0 +1,74 @@
+"""A colour grade of the whole frame (a gain and an offset per channel, the darks clipped) is not the face's.
+
+(a) No Blender: imaging.match_colour maps a graded image back into the reference's colours where the grade
+    did not clip it, and `clamp` clips the reference where the grade clipped the image.
+(b) kaiju (a bust, dark skin on a black background, no static vertex): its neutral frame under three grades
+    comes back neutral from the default fit. A gray image normalised as a whole keeps a per-channel grade as a
+    change of shading between differently coloured regions, and the clipped darks as a change of shape.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from rigfit_trainer.imaging import clamp, match_colour
+
+needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
+
+# (gain per channel, offset per channel): grades a deepfake's colour correction may apply
+GRADES = [((1.077, 0.982, 0.945), (-19.8, -5.0, -18.9)), ((1.098, 1.035, 1.076), (-21.9, -14.2, -9.3)),
+          ((0.975, 0.912, 1.016), (-12.5, -9.7, -10.1))]
+
+
+def _grade(img: np.ndarray, gain, offset) -> np.ndarray:
+    return np.clip(np.rint(img.astype(np.float32) * np.float32(gain) + np.float32(offset)), 0, 255).astype(np.uint8)
+
+
+def test_a_grade_is_undone_where_it_did_not_clip_and_the_reference_clipped_where_it_did():
+    rng = np.random.default_rng(0)
+    ref = np.zeros((128, 128, 3), np.uint8)  # flat patches of every shade, dark ones too, on black
+    for i in range(4):
+        for j in range(4):
+            ref[8 + 30 * i:32 + 30 * i, 8 + 30 * j:32 + 30 * j] = rng.integers(0, 200, 3)
+    gain, offset = (1.1, 0.9, 1.05), (-14.0, 6.0, -9.0)
+    graded = np.roll(_grade(ref, gain, offset), (2, -1), axis=(0, 1))  # and 2 px of misalignment
+    mapped, bounds = match_colour(graded, ref)
+    inner = np.zeros((128, 128), bool)
+    for i in range(4):
+        for j in range(4):
+            inner[14 + 30 * i:28 + 30 * i, 12 + 30 * j:28 + 30 * j] = True  # patch interiors, either alignment
+    assert np.allclose(bounds[0], [14.0 / 1.1, 0.0, 9.0 / 1.05], atol=1.0) and np.all(bounds[1] == 255)
+    unshifted = np.roll(mapped, (-2, 1), axis=(0, 1))
+    assert np.abs(unshifted.astype(int) - clamp(ref, bounds))[inner].max() <= 2  # the clipped darks too
+    same, none = match_colour(ref, ref)
+    assert np.array_equal(same, ref) and np.array_equal(clamp(ref, none), ref)
+
+
+@needs_bpy
+def test_a_graded_neutral_frame_comes_back_neutral(registered):
+    from rigfit_proto.registration import Registration
+    from rigfit_trainer.local_pool import LocalPool
+    from rigfit_trainer.methods.base import Budget, RegContext
+    from rigfit_trainer.methods.flow_setup import setup_for
+    from rigfit_trainer.params import ControlSpace, head_row
+    from rigfit_trainer.pipeline import build_method
+
+    folder = registered("kaiju")
+    reg = Registration.load(folder)
+    space = ControlSpace(reg, head=head_row(reg, folder))
+    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
+        rig = pool.add_rig(folder)
+        render = lambda us: pool.render(rig, space.to_poses(us))  # noqa: E731
+        (neutral,) = render([space.neutral()])
+        s = setup_for(RegContext.load(folder, reg), space)
+        rows = np.union1d(s.solve_rows(0.0), s.rigid)
+        at_rest = s.pixels(space.neutral()[None], rows)[0]
+        for gain, offset in GRADES:
+            res = build_method("flow", {}, RegContext.load(folder, reg)).fit(_grade(neutral, gain, offset), space,
+                                                                            render, Budget(renders=60))
+            drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - at_rest, axis=1)
+            print(f"grade {gain} {offset}: drift {drift.mean():.3f} px (max {drift.max():.2f})")
+            assert drift.mean() < 0.02, (gain, offset, drift.mean())
