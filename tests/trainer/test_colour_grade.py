@@ -1,7 +1,8 @@
 """A colour grade of the whole frame (a gain and an offset per channel, the darks clipped) is not the face's.
 
-(a) No Blender: imaging.match_colour maps a graded image back into the reference's colours where the grade
-    did not clip it, and `clamp` clips the reference where the grade clipped the image.
+(a) No Blender: imaging.match_colour maps a graded, misaligned image (moved onto the reference by the given
+    motion) back into the reference's colours where the grade did not clip it, and `clamp` clips the
+    reference where the grade clipped the image; an ungraded image is left as it is.
 (b) kaiju (a bust, dark skin on a black background, no static vertex): its neutral frame under three grades
     comes back neutral from the default fit. A gray image normalised as a whole keeps a per-channel grade as a
     change of shading between differently coloured regions, and the clipped darks as a change of shape.
@@ -35,7 +36,11 @@ def test_a_grade_is_undone_where_it_did_not_clip_and_the_reference_clipped_where
             ref[8 + 30 * i:32 + 30 * i, 8 + 30 * j:32 + 30 * j] = rng.integers(0, 200, 3)
     gain, offset = (1.1, 0.9, 1.05), (-14.0, 6.0, -9.0)
     graded = np.roll(_grade(ref, gain, offset), (2, -1), axis=(0, 1))  # and 2 px of misalignment
-    mapped, bounds = match_colour(graded, ref)
+    h, w = ref.shape[:2]
+    grid = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+    everywhere = np.ones((h, w), bool)
+    undo = grid + np.float32([-1, 2])  # (x, y): where each reference pixel is in the graded image
+    mapped, bounds = match_colour(graded, ref, undo, everywhere)
     inner = np.zeros((128, 128), bool)
     for i in range(4):
         for j in range(4):
@@ -43,8 +48,12 @@ def test_a_grade_is_undone_where_it_did_not_clip_and_the_reference_clipped_where
     assert np.allclose(bounds[0], [14.0 / 1.1, 0.0, 9.0 / 1.05], atol=1.0) and np.all(bounds[1] == 255)
     unshifted = np.roll(mapped, (-2, 1), axis=(0, 1))
     assert np.abs(unshifted.astype(int) - clamp(ref, bounds))[inner].max() <= 2  # the clipped darks too
-    same, none = match_colour(ref, ref)
+    same, none = match_colour(ref, ref, grid, everywhere)
     assert np.array_equal(same, ref) and np.array_equal(clamp(ref, none), ref)
+    expression = ref.copy()
+    expression[38:62, 38:62] = (200, 30, 30)  # one region changed, no grade: nothing is mapped
+    kept, none = match_colour(expression, ref, grid, everywhere)
+    assert np.array_equal(kept, expression) and np.all(none == [[0] * 3, [255] * 3])
 
 
 @needs_bpy

@@ -17,31 +17,36 @@ def prepare(img: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(gray, (BLUR_KERNEL, BLUR_KERNEL), BLUR_SIGMA)
 
 
-FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, a few px of shift)
+FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, flow's errors)
 FLAT_SLOPE = 0.5  # levels per px: the reference is "flat" below this slope (after the blur)
+COLOUR_GAIN = 0.5  # a channel's map is applied only where it lowers the pairs' median residual by this share
 
 
-def match_colour(img: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def match_colour(img: np.ndarray, reference: np.ndarray, onto: np.ndarray,
+                 valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A colour grade of the whole frame undone: `img` (H, W, 3) uint8 RGB mapped into the colours of
-    `reference` (the same scene, nearly aligned) by a gain and an offset per channel, fitted (least squares,
-    refitted without outliers: what an expression or a head motion changed) on blurred pixels where the
-    reference is flat (a few pixels of misalignment change nothing there) and `img` is neither clipped nor
-    near a clipped pixel. Returns (the mapped image, (2, 3) the range that a reference-coloured image must be
-    clamped to, `clamp`, to lose what the grade's clipping lost in `img`)."""
+    `reference` by a gain and an offset per channel, fitted (least squares, refitted without outliers) on
+    pixel pairs of `reference` and img moved onto it (`onto`: (H, W, 2) float32 cv2.remap coordinates into
+    img, e.g. their optical flow; `valid`: (H, W) bool where that motion is trusted), blurred, where the
+    reference is flat (what the motion leaves misaligned changes little there) and img is neither clipped nor
+    near a clipped pixel. A channel keeps its colours unless its map lowers the pairs' median residual by
+    COLOUR_GAIN (a clean frame's expression is no grade). Returns (the mapped image, (2, 3) the range that a
+    reference-coloured image must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
     import cv2
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
-    f, r = img.astype(np.float32), reference.astype(np.float32)
-    fb, rb = (cv2.GaussianBlur(x, (0, 0), sigma) for x in (f, r))
+    f = img.astype(np.float32)
+    moved = cv2.remap(f, onto, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fb, rb = (cv2.GaussianBlur(x, (0, 0), sigma) for x in (moved, reference.astype(np.float32)))
     gray = cv2.cvtColor(rb, cv2.COLOR_RGB2GRAY)
-    grad = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1))
-    flat = grad <= 8.0 * FLAT_SLOPE  # Sobel: 8x the slope
+    flat = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1)) <= 8.0 * FLAT_SLOPE
     reach = 2 * int(np.ceil(2.0 * sigma)) + 1  # a blurred pixel this close to a clipped one is not linear in it
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))
     gain, offset = np.ones(3, np.float32), np.zeros(3, np.float32)  # img = gain * reference + offset
     bounds = np.array([[0.0] * 3, [255.0] * 3], np.float32)
     for c in range(3):
-        ok = flat & cv2.erode(((f[..., c] > 0) & (f[..., c] < 255)).astype(np.uint8), kernel).astype(bool)
+        inside = cv2.erode(((img[..., c] > 0) & (img[..., c] < 255)).astype(np.uint8), kernel)
+        ok = flat & valid & cv2.remap(inside, onto, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
         x, y = rb[..., c][ok], fb[..., c][ok]
         if len(x) < 100 or x.std() < 2.0:
             continue
@@ -50,12 +55,12 @@ def match_colour(img: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np
         keep = res <= 3.0 * 1.4826 * np.median(res) + 1.0
         if keep.sum() >= 100:
             g, o = np.polyfit(x[keep], y[keep], 1)
-        if not 0.2 < g < 5.0:
-            continue
+        if not 0.2 < g < 5.0 or not np.median(np.abs(y - (g * x + o))) < (1 - COLOUR_GAIN) * np.median(np.abs(y - x)):
+            continue  # no grade the pairs can tell from what the motion left misaligned
         gain[c], offset[c] = g, o
         lo, hi = (0.0 - o) / g, (255.0 - o) / g  # the reference's levels the grade clipped
-        bounds[0, c] = max(0.0, lo) if (f[..., c] <= 0).any() else 0.0
-        bounds[1, c] = min(255.0, hi) if (f[..., c] >= 255).any() else 255.0
+        bounds[0, c] = max(0.0, lo) if (img[..., c] == 0).any() else 0.0
+        bounds[1, c] = min(255.0, hi) if (img[..., c] == 255).any() else 255.0
     mapped = np.clip(np.rint((f - offset) / gain), bounds[0], bounds[1]).astype(np.uint8)
     return mapped, bounds
 

@@ -14,7 +14,8 @@ State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a
 target: the deepfake's head motion and the few pixels of shift of a damaged frame. The "view" is the render
 at u moved by S; every pixel loss compares the view with the target (so the result is never worse than init).
 The target is first put into the colours of the start's render (imaging.match_colour: a gain and an offset per
-channel, a colour grade of the whole frame), and every view is clipped where that grade clipped the target.
+channel, a colour grade of the whole frame, fitted on pixel pairs that their dense flow aligns, and applied only
+where it explains the pairs much better than no grade), and every view is clipped where the grade clipped it.
 Each pass:
 
 1. flow: the view and the target go to gray, lightly blurred (`blur` sigma), normalised over the whole
@@ -78,8 +79,9 @@ import numpy as np
 
 from rigfit_trainer.imaging import affine_loss, clamp, match_colour, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
-from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, huber,
-                                                normalised_gray, sample_field, setup_for, similarity_jacobian, visible)
+from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dis_flow,
+                                                huber, normalised_gray, onto, sample_field, setup_for,
+                                                similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
@@ -119,9 +121,7 @@ class Method:
         with timed("flow"):
             a = normalised_gray(view, o.blur)
             b = normalised_gray(target, o.blur)
-            dis = cv2.DISOpticalFlow_create(o.preset)
-            if octaves := int(round(np.log2(s.scale))):  # the preset's patches are of a 256-pixel frame
-                dis.setFinestScale(max(0, dis.getFinestScale() + octaves))  # start as many octaves coarser
+            dis = dis_flow(s, o.preset)
             fwd = dis.calc(a, b, None)
             bwd = dis.calc(b, a, None) if o.fb_tol else None
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
@@ -260,7 +260,7 @@ class Method:
         start_img = tracker.render([u0])  # the start's render: the reference of the target's colours
         # a colour grade of the whole frame is not the face's: the target in the start's colours, and every
         # view clipped where the grade clipped the target
-        target, self._bounds = match_colour(target, start_img[0])
+        target, self._bounds = match_colour(target, start_img[0], *onto(s, start_img[0], target, o))
         goal = prepare(target)
         unused = list(start_img)  # the first view (the start, unmoved) is that render
 
