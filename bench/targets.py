@@ -290,16 +290,12 @@ def source_map(neutral: np.ndarray, posed: np.ndarray, triangles: np.ndarray,
     neutral, posed: (V, 3) world positions of every skinned-mesh vertex; triangles: (T, 3) rows of them. The
     posed triangles are rasterised (painter's order: far first, by mean camera depth) into a triangle-id
     buffer; each covered pixel centre gets its barycentric coordinates in its triangle, and the map points to
-    the same surface point projected at neutral. Uncovered pixels map to themselves.
+    the same surface point projected at neutral (a centre just outside its triangle by the triangle's own
+    affine map: no motion maps every pixel to itself). Uncovered pixels map to themselves.
     """
     w, h = camera["resolution"]
     p0, p1 = project(neutral, camera), project(posed, camera)  # (V, 2) pixels, (0, 0) = top-left corner
-    m = np.asarray(camera["matrix_world"], np.float64)
-    depth = ((posed - m[:3, 3]) @ m[:3, :3])[:, 2]  # larger = nearer the camera
-    ids = np.full((h, w), -1, np.int32)
-    pts = np.rint(np.clip(p1 - 0.5, -1e4, 1e4) * 16).astype(np.int32)[triangles]  # (T, 3, 2), 4 fraction bits
-    for t in np.argsort(depth[triangles].mean(axis=1)):
-        cv2.fillConvexPoly(ids, pts[t], int(t), lineType=cv2.LINE_8, shift=4)
+    ids = _triangle_ids(p1, posed, triangles, camera)
     gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
     src = np.stack([gx, gy], axis=-1)
     covered = ids >= 0
@@ -315,20 +311,39 @@ def source_map(neutral: np.ndarray, posed: np.ndarray, triangles: np.ndarray,
     safe = np.where(ok, den, 1.0)
     bv = np.where(ok, (d11 * d20 - d01 * d21) / safe, 1 / 3)
     bw = np.where(ok, (d00 * d21 - d01 * d20) / safe, 1 / 3)
-    bary = np.clip(np.stack([1 - bv - bw, bv, bw], axis=1), 0, None)  # pixel centres just outside: clamp
-    bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
-    src[ys, xs] = (bary[:, :, None] * p0[tri]).sum(axis=1) - 0.5
+    bary = np.stack([1 - bv - bw, bv, bw], axis=1)  # a centre just outside: the triangle's map extended,
+    clamped = np.clip(bary, 0, None)  # unless a sliver's map would throw it far (then onto the triangle)
+    clamped /= np.maximum(clamped.sum(1, keepdims=True), 1e-12)
+    ext, near = ((b[:, :, None] * p0[tri]).sum(axis=1) for b in (bary, clamped))
+    far = np.linalg.norm(ext - near, axis=1) > 1.0
+    src[ys, xs] = np.where(far[:, None], near, ext) - 0.5
     return src, covered
+
+
+def _triangle_ids(px: np.ndarray, world: np.ndarray, triangles: np.ndarray, camera: dict) -> np.ndarray:
+    """(H, W) int32: the triangle (row of `triangles`) that covers each pixel of the vertices' projection `px`
+    (V, 2), nearest last (painter's order by mean camera depth of `world` (V, 3)); -1 where none does."""
+    w, h = camera["resolution"]
+    m = np.asarray(camera["matrix_world"], np.float64)
+    depth = ((world - m[:3, 3]) @ m[:3, :3])[:, 2]  # larger = nearer the camera
+    ids = np.full((h, w), -1, np.int32)
+    pts = np.rint(np.clip(px - 0.5, -1e4, 1e4) * 16).astype(np.int32)[triangles]  # (T, 3, 2), 4 fraction bits
+    for t in np.argsort(depth[triangles].mean(axis=1)):
+        cv2.fillConvexPoly(ids, pts[t], int(t), lineType=cv2.LINE_8, shift=4)
+    return ids
 
 
 def warp(neutral_img: np.ndarray, neutral: np.ndarray, posed: np.ndarray, triangles: np.ndarray,
          camera: dict) -> np.ndarray:
-    """The neutral render (H, W, 3) pushed by the motion of the vertices from `neutral` to `posed` (V, 3);
-    pixels no posed triangle covers show the background (the median border colour of the neutral render)."""
+    """The neutral render (H, W, 3) pushed by the motion of the vertices from `neutral` to `posed` (V, 3):
+    what the posed mesh covers comes from the neutral render's same surface point; what the mesh covered at
+    neutral and no longer covers shows the background (the median border colour of the neutral render); the
+    rest (the background, geometry no skinned mesh holds) stays as it was. No motion gives the neutral render."""
     src, covered = source_map(neutral, posed, triangles, camera)
     out = cv2.remap(neutral_img, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     border = np.concatenate([neutral_img[0], neutral_img[-1], neutral_img[:, 0], neutral_img[:, -1]])
-    out[~covered] = np.median(border, axis=0).astype(np.uint8)
+    uncovered = (_triangle_ids(project(neutral, camera), neutral, triangles, camera) >= 0) & ~covered
+    out[uncovered] = np.median(border, axis=0).astype(np.uint8)  # elsewhere src is the identity
     return out
 
 

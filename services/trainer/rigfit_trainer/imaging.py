@@ -19,14 +19,15 @@ def prepare(img: np.ndarray) -> np.ndarray:
 
 FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, flow's errors)
 FLAT_SLOPE = 0.5  # levels per px: the reference is "flat" below this slope (after the blur)
+CLIPPED_SHARE = 0.001  # of the frame: at 0 (255) in a channel, that many pixels or more mean the grade clipped it
 COLOUR_GAIN = 0.5  # a channel's map is applied only where it lowers the pairs' median residual by this share
 
 
-def match_colour(img: np.ndarray, reference: np.ndarray, onto: np.ndarray,
+def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
                  valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A colour grade of the whole frame undone: `img` (H, W, 3) uint8 RGB mapped into the colours of
     `reference` by a gain and an offset per channel, fitted (least squares, refitted without outliers) on
-    pixel pairs of `reference` and img moved onto it (`onto`: (H, W, 2) float32 cv2.remap coordinates into
+    pixel pairs of `reference` and img moved onto it (`coords`: (H, W, 2) float32 cv2.remap coordinates into
     img, e.g. their optical flow; `valid`: (H, W) bool where that motion is trusted), blurred, where the
     reference is flat (what the motion leaves misaligned changes little there) and img is neither clipped nor
     near a clipped pixel. A channel keeps its colours unless its map lowers the pairs' median residual by
@@ -36,17 +37,18 @@ def match_colour(img: np.ndarray, reference: np.ndarray, onto: np.ndarray,
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
     f = img.astype(np.float32)
-    moved = cv2.remap(f, onto, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    moved = cv2.remap(f, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     fb, rb = (cv2.GaussianBlur(x, (0, 0), sigma) for x in (moved, reference.astype(np.float32)))
     gray = cv2.cvtColor(rb, cv2.COLOR_RGB2GRAY)
     flat = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1)) <= 8.0 * FLAT_SLOPE
-    reach = 2 * int(np.ceil(2.0 * sigma)) + 1  # a blurred pixel this close to a clipped one is not linear in it
+    reach = 2 * int(np.ceil(4.0 * sigma)) + 1  # the blur's reach: a pixel this close to a clipped one is not
+    # linear in it
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))
     gain, offset = np.ones(3, np.float32), np.zeros(3, np.float32)  # img = gain * reference + offset
     bounds = np.array([[0.0] * 3, [255.0] * 3], np.float32)
     for c in range(3):
         inside = cv2.erode(((img[..., c] > 0) & (img[..., c] < 255)).astype(np.uint8), kernel)
-        ok = flat & valid & cv2.remap(inside, onto, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
+        ok = flat & valid & cv2.remap(inside, coords, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
         x, y = rb[..., c][ok], fb[..., c][ok]
         if len(x) < 100 or x.std() < 2.0:
             continue
@@ -59,8 +61,10 @@ def match_colour(img: np.ndarray, reference: np.ndarray, onto: np.ndarray,
             continue  # no grade the pairs can tell from what the motion left misaligned
         gain[c], offset[c] = g, o
         lo, hi = (0.0 - o) / g, (255.0 - o) / g  # the reference's levels the grade clipped
-        bounds[0, c] = max(0.0, lo) if (img[..., c] == 0).any() else 0.0
-        bounds[1, c] = min(255.0, hi) if (img[..., c] == 255).any() else 255.0
+        least = CLIPPED_SHARE * img.shape[0] * img.shape[1]  # a few stray 0s or 255s are no clipping
+        bounds[0, c] = max(0.0, lo) if np.count_nonzero(img[..., c] == 0) >= least else 0.0
+        bounds[1, c] = min(255.0, hi) if np.count_nonzero(img[..., c] == 255) >= least else 255.0
+    bounds = np.rint(bounds)  # the levels `clamp` clips the views to, and the mapped target with them
     mapped = np.clip(np.rint((f - offset) / gain), bounds[0], bounds[1]).astype(np.uint8)
     return mapped, bounds
 
@@ -69,7 +73,7 @@ def clamp(img: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 clamped per channel to `bounds` (2, 3) (match_colour)."""
     if not (bounds[0] > 0).any() and not (bounds[1] < 255).any():
         return img
-    return np.clip(img, np.rint(bounds[0]), np.rint(bounds[1])).astype(np.uint8)
+    return np.clip(img, bounds[0], bounds[1]).astype(np.uint8)
 
 
 def pixel_loss(a: np.ndarray, b: np.ndarray) -> float:

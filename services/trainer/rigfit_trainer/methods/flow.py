@@ -101,6 +101,7 @@ class Method:
         self.options = self.given  # what a fit uses: `given` at the registration's resolution
         self.ctx = ctx
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
+        self._bounds = np.array([[0.0] * 3, [255.0] * 3])  # what views are clamped to (imaging.match_colour)
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -260,12 +261,14 @@ class Method:
         start_img = tracker.render([u0])  # the start's render: the reference of the target's colours
         # a colour grade of the whole frame is not the face's: the target in the start's colours, and every
         # view clipped where the grade clipped the target
+        given = target
         target, self._bounds = match_colour(target, start_img[0], *onto(s, start_img[0], target, o))
         goal = prepare(target)
         unused = list(start_img)  # the first view (the start, unmoved) is that render
 
         def view_of(u, sim):  # (view image as compared, its pixel loss): the render at u moved by the similarity
-            (img,) = [unused.pop()] if unused else tracker.render([u])
+            first = unused and np.array_equal(u, u0) and not np.any(sim)
+            (img,) = [unused.pop()] if first else tracker.render([u])
             tracker.iterations += 1
             with timed("loss"):
                 moved = s.warp(img, sim)
@@ -283,6 +286,8 @@ class Method:
             # from the image aligned onto the target; the better of the two (by pixel loss) is the fit
             why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False, hold=False)[0]
         self._keep_start(s, tracker, goal, u0, start_img, warm)
+        if tracker.best_image is not None:  # the loss reported: the fit's image against the frame as given
+            tracker.best_loss = pixel_loss(prepare(tracker.best_image), prepare(given))
         return tracker.result(why)
 
     def _keep_start_fraction(self, s: FlowSetup) -> float:

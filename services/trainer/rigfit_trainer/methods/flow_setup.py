@@ -252,7 +252,7 @@ def onto(s: FlowSetup, view: np.ndarray, target: np.ndarray, o) -> tuple[np.ndar
     h, w = fwd.shape[:2]
     coords = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))) + fwd
     back = cv2.remap(bwd, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return coords, np.linalg.norm(fwd + back, axis=2) <= float(o.fb_tol or 1.5)
+    return coords, np.linalg.norm(fwd + back, axis=2) <= float(o.fb_tol or 1.5 * s.scale)
 
 
 def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
