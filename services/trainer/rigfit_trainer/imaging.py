@@ -20,6 +20,7 @@ def prepare(img: np.ndarray) -> np.ndarray:
 FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, flow's errors)
 FLAT_SLOPE = 0.5  # levels per px: the reference is "flat" below this slope (after the blur)
 CLIPPED_SHARE = 0.001  # of the frame: at 0 (255) in a channel, that many pixels or more mean the grade clipped it
+MIN_GRADE = 3.0  # levels: the pairs' median difference below which a channel is taken as ungraded
 COLOUR_GAIN = 0.5  # a channel's map is applied only where it lowers the pairs' median residual by this share
 
 
@@ -30,9 +31,10 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     pixel pairs of `reference` and img moved onto it (`coords`: (H, W, 2) float32 cv2.remap coordinates into
     img, e.g. their optical flow; `valid`: (H, W) bool where that motion is trusted), blurred, where the
     reference is flat (what the motion leaves misaligned changes little there) and img is neither clipped nor
-    near a clipped pixel. A channel keeps its colours unless its map lowers the pairs' median residual by
-    COLOUR_GAIN (a clean frame's expression is no grade). Returns (the mapped image, (2, 3) the range that a
-    reference-coloured image must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
+    near a clipped pixel. A channel keeps its colours unless the pairs differ by MIN_GRADE levels (median) and
+    its map lowers that by COLOUR_GAIN (a clean frame's expression or turned head is no grade). Returns (the
+    mapped image, (2, 3) the range that a reference-coloured image must be clamped to, `clamp`, to lose what
+    the grade's clipping lost in img)."""
     import cv2
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
@@ -57,8 +59,9 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
         keep = res <= 3.0 * 1.4826 * np.median(res) + 1.0
         if keep.sum() >= 100:
             g, o = np.polyfit(x[keep], y[keep], 1)
-        if not 0.2 < g < 5.0 or not np.median(np.abs(y - (g * x + o))) < (1 - COLOUR_GAIN) * np.median(np.abs(y - x)):
-            continue  # no grade the pairs can tell from what the motion left misaligned
+        plain, fitted = float(np.median(np.abs(y - x))), float(np.median(np.abs(y - (g * x + o))))
+        if not 0.2 < g < 5.0 or plain < MIN_GRADE or not fitted < (1 - COLOUR_GAIN) * plain:
+            continue  # no grade, or none the pairs can tell from shading and what the motion left misaligned
         gain[c], offset[c] = g, o
         lo, hi = (0.0 - o) / g, (255.0 - o) / g  # the reference's levels the grade clipped
         least = CLIPPED_SHARE * img.shape[0] * img.shape[1]  # a few stray 0s or 255s are no clipping
