@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rigfit_trainer.imaging import clamp, match_colour
+from trainer_helpers import neutral_scene
 
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
 
@@ -58,26 +59,13 @@ def test_a_grade_is_undone_where_it_did_not_clip_and_the_reference_clipped_where
 
 @needs_bpy
 def test_a_graded_neutral_frame_comes_back_neutral(registered):
-    from rigfit_proto.registration import Registration
-    from rigfit_trainer.local_pool import LocalPool
     from rigfit_trainer.methods.base import Budget, RegContext
-    from rigfit_trainer.methods.flow_setup import setup_for
-    from rigfit_trainer.params import ControlSpace, head_row
     from rigfit_trainer.pipeline import build_method
 
     folder = registered("kaiju")
-    reg = Registration.load(folder)
-    space = ControlSpace(reg, head=head_row(reg, folder))
-    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
-        rig = pool.add_rig(folder)
-        render = lambda us: pool.render(rig, space.to_poses(us))  # noqa: E731
-        (neutral,) = render([space.neutral()])
-        s = setup_for(RegContext.load(folder, reg), space)
-        rows = np.union1d(s.solve_rows(0.0), s.rigid)
-        at_rest = s.pixels(space.neutral()[None], rows)[0]
+    with neutral_scene(folder) as (reg, space, render, neutral, drift):
         for gain, offset in GRADES:
-            res = build_method("flow", {}, RegContext.load(folder, reg)).fit(_grade(neutral, gain, offset), space,
-                                                                            render, Budget(renders=60))
-            drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - at_rest, axis=1)
-            print(f"grade {gain} {offset}: drift {drift.mean():.3f} px (max {drift.max():.2f})")
-            assert drift.mean() < 0.02, (gain, offset, drift.mean())
+            method = build_method("flow", {}, RegContext.load(folder, reg))
+            px = drift(method.fit(_grade(neutral, gain, offset), space, render, Budget(renders=60)).u)
+            print(f"grade {gain} {offset}: drift {px.mean():.3f} px (max {px.max():.2f})")
+            assert px.mean() < 0.02, (gain, offset, px.mean())

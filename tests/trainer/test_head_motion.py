@@ -32,7 +32,7 @@ from rigfit_trainer.params import (HEAD_LOCATION_FRACTION, HEAD_ROTATION_DEG, Co
                                    key_neutrals, quat_mul)
 from rigfit_trainer.rig_model import TorchRigModel
 from test_params import _frame, hybrid_registration
-from trainer_helpers import torch_vs_blender
+from trainer_helpers import neutral_scene, torch_vs_blender
 from test_rig_model_torch import reference
 
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
@@ -233,27 +233,17 @@ def test_a_shifted_neutral_frame_moves_neither_the_face_nor_the_head(registered)
     every noise seed tried (one seed alone was a coin toss before the frame's shift was held)."""
     import cv2
 
-    from rigfit_trainer.local_pool import LocalPool
     from rigfit_trainer.methods.base import RegContext
     from rigfit_trainer.pipeline import build_method
-    from rigfit_trainer.methods.flow_setup import setup_for
 
     folder = registered("sample")
-    reg = Registration.load(folder)
-    space = ControlSpace(reg, head=head_row(reg, folder))
-    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
-        rig = pool.add_rig(folder)
-        render = lambda us: pool.render(rig, space.to_poses(us))  # noqa: E731
-        (neutral,) = render([space.neutral()])
+    with neutral_scene(folder) as (reg, space, render, neutral, drift_of):
         h, w = neutral.shape[:2]
         shifted = cv2.warpAffine(neutral, np.float32([[1, 0, 2], [0, 1, -3]]), (w, h), borderMode=cv2.BORDER_REPLICATE)
-        s = setup_for(RegContext.load(folder, reg), space)
-        rows = np.union1d(s.solve_rows(0.0), s.rigid)
         for seed in range(4):
             noisy = np.clip(shifted + np.random.default_rng(seed).normal(0, 3, shifted.shape), 0, 255).astype(np.uint8)
             method = build_method("flow", {}, RegContext.load(folder, reg))
-            res = method.fit(noisy, space, render, Budget(renders=40))
-            drift = np.linalg.norm(s.pixels(res.u[None], rows)[0] - s.pixels(space.neutral()[None], rows)[0], axis=1)
+            drift = drift_of(method.fit(noisy, space, render, Budget(renders=40)).u)
             print(f"seed {seed}: drift {drift.mean():.3f} px (max {drift.max():.2f}), similarity {method.similarity}")
             assert drift.mean() < 0.3, (seed, drift.mean())
             assert np.allclose(method.similarity[:2], (2, -3), atol=0.5), (seed, method.similarity)

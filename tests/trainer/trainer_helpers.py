@@ -57,3 +57,32 @@ def jaw_open_scene(folder: Path):
             return pool.render(rig, space.to_poses(us))
 
         yield reg, space, render, gt
+
+
+@contextlib.contextmanager
+def neutral_scene(folder: Path):
+    """(registration, space with the head row, render, the neutral render, drift(u) -> (N,) px that u moves the
+    face's solve points and the head's rigid points from neutral) through an embedded pool of 2 workers that
+    lives as long as the context: what a fit of a damaged neutral frame must leave at rest."""
+    from rigfit_trainer.local_pool import LocalPool
+    from rigfit_trainer.methods.base import RegContext
+    from rigfit_trainer.methods.flow_setup import setup_for
+    from rigfit_trainer.params import head_row
+
+    reg = Registration.load(folder)
+    space = ControlSpace(reg, head=head_row(reg, folder))
+    with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
+        rig = pool.add_rig(folder)
+
+        def render(us):
+            return pool.render(rig, space.to_poses(us))
+
+        (neutral,) = render([space.neutral()])
+        s = setup_for(RegContext.load(folder, reg), space)
+        rows = np.union1d(s.solve_rows(0.0), s.rigid)
+        at_rest = s.pixels(space.neutral()[None], rows)[0]
+
+        def drift(u: np.ndarray) -> np.ndarray:
+            return np.linalg.norm(s.pixels(u[None], rows)[0] - at_rest, axis=1)
+
+        yield reg, space, render, neutral, drift
