@@ -59,10 +59,14 @@ def test_a_head_without_a_head_name_is_found_by_structure(base, variant):
 
 
 def test_an_unweighted_jaw_with_a_weighted_child_is_a_control(variant):
+    """The jaw moves the face through its child; the child at its pivot is the jaw's skin, not a second control
+    for the same motion (it fitted worse: docs/zoo.md)."""
     reg = variant("jaw_children")
     jaw = next(c for c in reg["facial_controls"] if c["name"] == "jaw")
     assert not jaw["weighted"] and jaw["moves_vertices"] > 0
-    assert any(c["name"] == "jaw_skin" for c in reg["facial_controls"])
+    assert not any(c["name"] == "jaw_skin" for c in reg["facial_controls"])
+    (skin,) = [e for e in reg["excluded_bones"] if e["name"] == "jaw_skin"]
+    assert skin["reason"] == "the skin of its parent jaw, at its pivot: jaw moves it"
 
 
 def test_missing_textures_render_as_untextured_with_file_names_only(variant):

@@ -3,7 +3,7 @@ carries a compact group of weighted bones."""
 import pytest
 
 from rigfit_renderer.naming import BoneTree
-from rigfit_renderer.structure import NoHeadStructure, head_by_face_parts, head_by_structure
+from rigfit_renderer.structure import NoHeadStructure, duplicated_by_parent, head_by_face_parts, head_by_structure
 
 
 def _body(face: int, fingers: int):
@@ -82,3 +82,16 @@ def test_an_unweighted_group_of_face_bones_is_not_the_head_and_too_few_parts_dec
     assert head_by_face_parts(lone, {"jaw", "arm"}) is None  # one part: no evidence
     words = BoneTree({"root": None, "forearm": "root", "spear": "root"})
     assert head_by_face_parts(words, {"forearm", "spear"}) is None
+
+
+def test_a_weighted_child_at_its_unweighted_parents_pivot_is_the_parents_skin():
+    # jaw (no weights) -> jaw_skin (its weights, at its pivot), chin (elsewhere); mouth -> two lips at one point
+    tree = BoneTree({"head": None, "jaw": "head", "jaw_skin": "jaw", "chin": "jaw", "mouth": "head",
+                     "lip_t": "mouth", "lip_b": "mouth", "eye": "head", "eye_def": "eye"})
+    at = {"head": 0, "jaw": 1, "jaw_skin": 1, "chin": 2, "mouth": 3, "lip_t": 3, "lip_b": 3, "eye": 4, "eye_def": 4}
+    distance = lambda a, b: abs(at[a] - at[b])  # noqa: E731
+    weighted = {"jaw_skin", "chin", "lip_t", "lip_b", "eye", "eye_def"}
+    controls = ["jaw", "jaw_skin", "chin", "mouth", "lip_t", "lip_b", "eye", "eye_def"]
+    assert duplicated_by_parent(tree, controls, weighted, distance, 0.01) == {"jaw_skin": "jaw"}
+    # a weighted eye keeps its child (its own skin is its own); an unweighted child (a tweaker) stays
+    assert duplicated_by_parent(tree, controls, weighted - {"jaw_skin"}, distance, 0.01) == {}

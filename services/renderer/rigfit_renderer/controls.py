@@ -16,7 +16,7 @@ import numpy as np
 
 from rigfit_proto.registration import Channels, ExcludedBone, FacialControl, SearchSpace
 
-from . import naming, search_space
+from . import naming, search_space, structure
 from .candidates import candidates  # noqa: F401 - registration's steps read it here
 from .impact import impact_filename
 from .probe import probe_bones
@@ -105,7 +105,13 @@ def probe_controls(arm: bpy.types.Object, meshes: list[str], tree: naming.BoneTr
         controls.append(b)
         face_mask |= moved_loc | moved_rot
         face_move = np.maximum(face_move, np.maximum(p.location, p.rotation))
-    return Probed(controls, excluded, probes, units, face_mask, face_move, tol)
+    world = {b: arm.matrix_world @ arm.data.bones[b].head_local for b in controls}
+    same = structure.duplicated_by_parent(tree, controls, weighted, lambda a, b: (world[a] - world[b]).length,
+                                          1e-3 * face_height)
+    for b, parent in same.items():
+        excluded.append(ExcludedBone(name=b, reason=f"the skin of its parent {parent}, at its pivot: "
+                                                     f"{parent} moves it"))
+    return Probed([b for b in controls if b not in same], excluded, probes, units, face_mask, face_move, tol)
 
 
 def facial_controls(arm: bpy.types.Object, tree: naming.BoneTree, weights: list, face_height: float,
