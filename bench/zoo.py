@@ -45,7 +45,8 @@ VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rota
             "jaw_children", "no_head_name", "no_textures", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
 GENERATED = {"rigify": REPO / "tests/fixtures/make_rigify_rig.py"}  # rigs the zoo makes from Blender's metarigs
-NO_JAW = {"kaiju"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the head
+NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the
+# head; godette has no jaw bone (its mouth is shape keys)
 
 
 def base_file(rig: str, work: Path) -> Path:
