@@ -85,13 +85,23 @@ def test_an_unweighted_group_of_face_bones_is_not_the_head_and_too_few_parts_dec
 
 
 def test_a_weighted_child_at_its_unweighted_parents_pivot_is_the_parents_skin():
-    # jaw (no weights) -> jaw_skin (its weights, at its pivot), chin (elsewhere); mouth -> two lips at one point
+    # jaw (no weights) -> jaw_skin (its weights, at its pivot), chin (elsewhere); mouth -> two lips at one point;
+    # brow (no weights) -> brow_def (elsewhere); nose_ctl (not a control) -> nose (at its pivot)
     tree = BoneTree({"head": None, "jaw": "head", "jaw_skin": "jaw", "chin": "jaw", "mouth": "head",
-                     "lip_t": "mouth", "lip_b": "mouth", "eye": "head", "eye_def": "eye"})
-    at = {"head": 0, "jaw": 1, "jaw_skin": 1, "chin": 2, "mouth": 3, "lip_t": 3, "lip_b": 3, "eye": 4, "eye_def": 4}
-    distance = lambda a, b: abs(at[a] - at[b])  # noqa: E731
-    weighted = {"jaw_skin", "chin", "lip_t", "lip_b", "eye", "eye_def"}
-    controls = ["jaw", "jaw_skin", "chin", "mouth", "lip_t", "lip_b", "eye", "eye_def"]
-    assert duplicated_by_parent(tree, controls, weighted, distance, 0.01) == {"jaw_skin": "jaw"}
-    # a weighted eye keeps its child (its own skin is its own); an unweighted child (a tweaker) stays
-    assert duplicated_by_parent(tree, controls, weighted - {"jaw_skin"}, distance, 0.01) == {}
+                     "lip_t": "mouth", "lip_b": "mouth", "eye": "head", "eye_def": "eye", "brow": "head",
+                     "brow_def": "brow", "nose_ctl": "head", "nose": "nose_ctl"})
+    at = {"head": 0, "jaw": 1, "jaw_skin": 1, "chin": 2, "mouth": 3, "lip_t": 3, "lip_b": 3, "eye": 4, "eye_def": 4,
+          "brow": 5, "brow_def": 6, "nose": 7}  # no pivot for nose_ctl: only controls are measured
+
+    def distance(a, b):
+        return abs(at[a] - at[b])
+
+    weighted = {"jaw_skin", "chin", "lip_t", "lip_b", "eye", "eye_def", "brow_def", "nose"}
+    controls = ["jaw", "jaw_skin", "chin", "mouth", "lip_t", "lip_b", "eye", "eye_def", "brow", "brow_def", "nose"]
+    always = lambda c, p: True  # noqa: E731
+    assert duplicated_by_parent(tree, controls, weighted, distance, 0.01, always) == {"jaw_skin": "jaw"}
+    # an unweighted child (a tweaker) stays; so does one that moves what its parent does not
+    assert duplicated_by_parent(tree, controls, weighted - {"jaw_skin"}, distance, 0.01, always) == {}
+    assert duplicated_by_parent(tree, controls, weighted, distance, 0.01, lambda c, p: False) == {}
+    # the distance decides: with a tolerance that reaches the chin, the jaw's two children share its pivot
+    assert duplicated_by_parent(tree, controls, weighted, distance, 1.5, always) == {"brow_def": "brow"}

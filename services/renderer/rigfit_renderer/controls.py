@@ -105,9 +105,10 @@ def probe_controls(arm: bpy.types.Object, meshes: list[str], tree: naming.BoneTr
         controls.append(b)
         face_mask |= moved_loc | moved_rot
         face_move = np.maximum(face_move, np.maximum(p.location, p.rotation))
-    world = {b: arm.matrix_world @ arm.data.bones[b].head_local for b in controls}
+    world = {b: arm.matrix_world @ arm.pose.bones[b].head for b in controls}  # the pivots as probed
+    moved = {b: (probes[b].location > tol) | (probes[b].rotation > tol) for b in controls}
     same = structure.duplicated_by_parent(tree, controls, weighted, lambda a, b: (world[a] - world[b]).length,
-                                          1e-3 * face_height)
+                                          1e-3 * face_height, lambda c, p: not (moved[c] & ~moved[p]).any())
     for b, parent in same.items():
         excluded.append(ExcludedBone(name=b, reason=f"the skin of its parent {parent}, at its pivot: "
                                                      f"{parent} moves it"))

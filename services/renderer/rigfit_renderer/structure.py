@@ -69,21 +69,23 @@ def head_by_face_parts(tree: BoneTree, weighted: set[str]) -> str | None:
 
 
 def duplicated_by_parent(tree: BoneTree, controls: list[str], weighted: set[str],
-                         distance: Callable[[str, str], float], tol: float) -> dict[str, str]:
+                         distance: Callable[[str, str], float], tol: float,
+                         moves_within: Callable[[str, str], bool]) -> dict[str, str]:
     """{control: the control it duplicates} for each weighted control at its parent control's pivot (`distance`
-    between their heads <= tol) where that parent deforms nothing itself and has no other child there: the
-    parent's own skin on a helper bone (a jaw whose weights sit on a child at its pivot), whose motion the
-    parent's rotation and location make; on its own it would tear that skin from what else the parent carries.
-    Two controls for one motion fitted worse (docs/zoo.md). Children of a parent that several share a pivot
-    with (lips fanning out from one point), and a control rig's unweighted tweakers, stay. `controls` in the
-    bone tree's order."""
+    between their heads <= tol), moving nothing its parent does not (`moves_within(control, parent)`), where
+    that parent deforms nothing itself and has no other control child there: the parent's own skin on a
+    helper bone (a jaw whose weights sit on a child at its pivot), whose motion the parent's rotation and
+    location make; on its own it would tear that skin from what else the parent carries. Two controls for
+    one motion fitted worse (docs/zoo.md). Children of a parent that several share a pivot with (lips
+    fanning out from one point), and a control rig's unweighted tweakers, stay."""
     kept = set(controls)
     out: dict[str, str] = {}
     for c in controls:
         p = tree.parent.get(c)
-        if c not in weighted or p not in kept or p in out or p in weighted or distance(c, p) > tol:
+        if c not in weighted or p not in kept or p in weighted or distance(c, p) > tol:
             continue
         if any(k != c and k in kept and distance(k, p) <= tol for k in tree.children(p)):
             continue
-        out[c] = p
+        if moves_within(c, p):
+            out[c] = p
     return out
