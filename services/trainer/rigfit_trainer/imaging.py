@@ -33,8 +33,8 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     reference is flat (what the motion leaves misaligned changes little there) and img is neither clipped nor
     near a clipped pixel. A channel keeps its colours unless the pairs differ by MIN_GRADE levels (median) and
     its map lowers that by COLOUR_GAIN (a clean frame's expression or turned head is no grade). Returns (the
-    mapped image, (2, 3) the range that a reference-coloured image must be clamped to, `clamp`, to lose what
-    the grade's clipping lost in img)."""
+    mapped image (img itself when no channel is graded), (2, 3) the range that a reference-coloured image
+    must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
     import cv2
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
@@ -48,6 +48,7 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (reach, reach))
     gain, offset = np.ones(3, np.float32), np.zeros(3, np.float32)  # img = gain * reference + offset
     bounds = np.array([[0.0] * 3, [255.0] * 3], np.float32)
+    least = CLIPPED_SHARE * img.shape[0] * img.shape[1]  # a few stray 0s or 255s are no clipping
     for c in range(3):
         inside = cv2.erode(((img[..., c] > 0) & (img[..., c] < 255)).astype(np.uint8), kernel)
         ok = flat & valid & cv2.remap(inside, coords, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
@@ -64,9 +65,10 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
             continue  # no grade, or none the pairs can tell from shading and what the motion left misaligned
         gain[c], offset[c] = g, o
         lo, hi = (0.0 - o) / g, (255.0 - o) / g  # the reference's levels the grade clipped
-        least = CLIPPED_SHARE * img.shape[0] * img.shape[1]  # a few stray 0s or 255s are no clipping
         bounds[0, c] = max(0.0, lo) if np.count_nonzero(img[..., c] == 0) >= least else 0.0
         bounds[1, c] = min(255.0, hi) if np.count_nonzero(img[..., c] == 255) >= least else 255.0
+    if np.all(gain == 1) and np.all(offset == 0):
+        return img, bounds  # no channel graded: img itself
     bounds = np.rint(bounds)  # the levels `clamp` clips the views to, and the mapped target with them
     mapped = np.clip(np.rint((f - offset) / gain), bounds[0], bounds[1]).astype(np.uint8)
     return mapped, bounds

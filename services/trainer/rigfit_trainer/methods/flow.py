@@ -79,8 +79,8 @@ import numpy as np
 
 from rigfit_trainer.imaging import affine_loss, clamp, match_colour, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
-from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dis_flow,
-                                                huber, normalised_gray, onto, sample_field, setup_for,
+from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dense_flow,
+                                                huber, onto, sample_field, setup_for,
                                                 similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
@@ -102,6 +102,7 @@ class Method:
         self.ctx = ctx
         self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
         self._bounds = np.array([[0.0] * 3, [255.0] * 3])  # what views are clamped to (imaging.match_colour)
+        self._start_flow = None  # (view, target, its gray, flows) the fit measured before the first pass
 
     # -- one flow + solve -------------------------------------------------------------------------------
     def _correspondences(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, view: np.ndarray, target: np.ndarray):
@@ -119,12 +120,11 @@ class Method:
         px_all = apply_similarity(sim, q_all, s.centre)
         vis_all = visible(px_all, s.depth(world.numpy()), view.shape[:2], float(o.vis_cell),
                           o.vis_depth * s.face_height)
-        with timed("flow"):
-            a = normalised_gray(view, o.blur)
-            b = normalised_gray(target, o.blur)
-            dis = dis_flow(s, o.preset)
-            fwd = dis.calc(a, b, None)
-            bwd = dis.calc(b, a, None) if o.fb_tol else None
+        start, self._start_flow = self._start_flow, None
+        if start is not None and start[0] is view and start[1] is target:  # the start's flow, measured in fit
+            a, fwd, bwd = start[2:]
+        else:
+            a, fwd, bwd = dense_flow(s, view, target, o, back=bool(o.fb_tol))
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
         # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
@@ -262,7 +262,10 @@ class Method:
         # a colour grade of the whole frame is not the face's: the target in the start's colours, and every
         # view clipped where the grade clipped the target
         given = target
-        target, self._bounds = match_colour(target, start_img[0], *onto(s, start_img[0], target, o))
+        a, fwd, bwd = dense_flow(s, start_img[0], target, o)
+        target, self._bounds = match_colour(target, start_img[0], *onto(fwd, bwd, float(o.fb_tol or 1.5 * s.scale)))
+        # no grade: the first pass's flow (the start unmoved, this target) is the one just measured
+        self._start_flow = (start_img[0], target, a, fwd, bwd if o.fb_tol else None) if target is given else None
         goal = prepare(target)
         unused = list(start_img)  # the first view (the start, unmoved) is that render
 

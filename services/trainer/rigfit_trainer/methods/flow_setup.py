@@ -229,30 +229,31 @@ def normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
     return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
 
 
-def dis_flow(s: FlowSetup, preset: int):
-    """OpenCV's DIS flow at `preset`, its finest scale as many octaves coarser as the frame is larger than 256
-    pixels (the preset's patches are of a 256-pixel frame)."""
-    import cv2
-
-    dis = cv2.DISOpticalFlow_create(preset)
-    if octaves := int(round(np.log2(s.scale))):
-        dis.setFinestScale(max(0, dis.getFinestScale() + octaves))
-    return dis
-
-
-def onto(s: FlowSetup, view: np.ndarray, target: np.ndarray, o) -> tuple[np.ndarray, np.ndarray]:
-    """The target moved onto the view by their dense flow (flow options `o`: blur, preset, fb_tol): ((H, W, 2)
-    float32 cv2.remap coordinates into the target, (H, W) bool where the flow back agrees within fb_tol px)."""
+def dense_flow(s: FlowSetup, view: np.ndarray, target: np.ndarray, o,
+               back: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """OpenCV's DIS flow between the view and the target as the flow options `o` (blur, preset) prepare them,
+    its finest scale as many octaves coarser as the frame is larger than 256 pixels (the preset's patches are
+    of a 256-pixel frame) -> (the view's normalised gray, (H, W, 2) flow view -> target, and target -> view
+    when `back`, else None)."""
     import cv2
 
     with timed("flow"):
         a, b = normalised_gray(view, o.blur), normalised_gray(target, o.blur)
-        dis = dis_flow(s, o.preset)
-        fwd, bwd = dis.calc(a, b, None), dis.calc(b, a, None)
+        dis = cv2.DISOpticalFlow_create(o.preset)
+        if octaves := int(round(np.log2(s.scale))):
+            dis.setFinestScale(max(0, dis.getFinestScale() + octaves))
+        return a, dis.calc(a, b, None), dis.calc(b, a, None) if back else None
+
+
+def onto(fwd: np.ndarray, bwd: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The target moved onto the view by their dense flow (dense_flow): ((H, W, 2) float32 cv2.remap
+    coordinates into the target, (H, W) bool where the flow back agrees within `tol` px)."""
+    import cv2
+
     h, w = fwd.shape[:2]
     coords = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))) + fwd
     back = cv2.remap(bwd, coords, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return coords, np.linalg.norm(fwd + back, axis=2) <= float(o.fb_tol or 1.5 * s.scale)
+    return coords, np.linalg.norm(fwd + back, axis=2) <= tol
 
 
 def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
