@@ -2,7 +2,7 @@
 """The rig zoo (not a test): every bundled rig and generated variants of it, fitted with the default method.
 
     .venv/bin/python bench/zoo.py [--quick] [--rigs sample,kaiju,...] [--variants base,units:0.01,...]
-        [--kinds clean,degraded,warped] [--random N] [--work var/zoo] [--out var/zoo/fit.jsonl]
+        [--kinds clean,degraded,warped] [--random N] [--seeds 0,1,2] [--work var/zoo] [--out var/zoo/fit.jsonl]
 
 Rigs: the sample rig, every rig of rigs/ (README there) and `rigify`, a Rigify control rig with its face generated
 from Blender's human metarig (tests/fixtures/make_rigify_rig.py, made once under WORK/rigs). Variants (rigfit_renderer.variants, made once under
@@ -17,7 +17,10 @@ budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults. Rows go to -
 bench/fit.py's format; rig names are `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and
 worst, the share of frames worse than neutral (ratio2d > 1), the mean ratio2d of the medium region GTs (what
 base and variants share), the drift of the neutral frame (mean px at face vertices: what a fit adds to a frame
-with no expression), s/frame; a variant whose registration fails is a row with its one-line error.
+with no expression, the mean over the seeds), s/frame; a variant whose registration fails is a row with its
+one-line error. --seeds S,...: every fit at each damage and head-motion seed (bench/fit.py --seed). A second
+table sets each variant against its base on the frames both fitted (kind, GT, seed), with a bootstrap
+interval over those frames: one GT at one seed is not a comparison (docs/zoo.md).
 --quick (CI smoke): the sample rig, variants base and units:0.1, clean targets, 2 expressions + 1 random.
 """
 from __future__ import annotations
@@ -102,18 +105,49 @@ def summary(rows: list[dict], errors: dict[str, str]) -> str:
     lines = []
     for (rig, variant, method, kind), rs in sorted(groups.items()):
         r2 = np.array([r["ratio2d"] for r in rs if r.get("ratio2d") is not None])
-        drift = [r["abs2d_px"] for r in rs if r["expression"] == "neutral"]
+        drift = [r["abs2d_px"] for r in rs if r["expression"] == "neutral" and r.get("abs2d_px") is not None]
         medium = [r["ratio2d"] for r in rs if r["expression"].endswith("-medium") and r.get("ratio2d") is not None]
         lines.append([rig, variant, method, kind, str(len(r2)), f"{r2.mean():.3f}" if len(r2) else "-",
                       f"{r2.max():.3f}" if len(r2) else "-", f"{(r2 > 1).mean():.0%}" if len(r2) else "-",
-                      f"{np.mean(medium):.3f}" if medium else "-", f"{drift[0]:.2f}" if drift else "-",
+                      f"{np.mean(medium):.3f}" if medium else "-", f"{np.mean(drift):.2f}" if drift else "-",
                       f"{np.mean([r['seconds'] for r in rs]):.2f}"])
     for name, err in sorted(errors.items()):
         rig, _, variant = name.partition("/")
         lines.append([rig, variant, "-", "-", "0", "-", "-", "-", "-", "-", f"FAILED: {err[:120]}"])
+    return _table(head, lines)
+
+
+def _table(head: list[str], lines: list[list[str]]) -> str:
     widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
     fmt = lambda cells: "| " + " | ".join(str(c).ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     return "\n".join([fmt(head), fmt(["-" * w for w in widths]), *map(fmt, lines)])
+
+
+def against_base(rows: list[dict], n_boot: int = 4000) -> str:
+    """Each variant against its base rig on the frames both fitted with a ratio (same kind, GT and seed): the two
+    means, the variant's relative to the base's, a 90% bootstrap interval of it (frames resampled in pairs),
+    the mean absolute difference per frame, and the worst frame of each."""
+    fits: dict[tuple[str, str], dict[tuple, float]] = {}
+    for r in rows:
+        if r["method"] != "neutral" and "error" not in r and r.get("ratio2d") is not None:
+            rig, _, variant = r["rig"].partition("/")
+            fits.setdefault((rig, variant), {})[r["kind"], r["expression"], int(r["seed"])] = r["ratio2d"]
+    head = ["rig", "variant", "frames", "base_mean", "variant_mean", "relative", "90% interval", "mean_abs_diff",
+            "worst base / variant"]
+    lines = []
+    for (rig, variant), fit in sorted(fits.items()):
+        base = fits.get((rig, "base"))
+        keys = sorted(fit.keys() & base.keys()) if base and variant != "base" else []
+        if not keys:
+            continue
+        v, b = np.array([fit[k] for k in keys]), np.array([base[k] for k in keys])
+        pick = np.random.default_rng(0).integers(0, len(keys), size=(n_boot, len(keys)))
+        rel = v[pick].mean(1) / np.maximum(b[pick].mean(1), 1e-9) - 1
+        lo, hi = np.percentile(rel, [5, 95])
+        lines.append([rig, variant, str(len(keys)), f"{b.mean():.3f}", f"{v.mean():.3f}",
+                      f"{v.mean() / max(b.mean(), 1e-9) - 1:+.0%}", f"{lo:+.0%} .. {hi:+.0%}",
+                      f"{np.abs(v - b).mean():.3f}", f"{b.max():.3f} / {v.max():.3f}"])
+    return _table(head, lines)
 
 
 def main(argv=None) -> int:
@@ -123,6 +157,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=None, help=f"comma list of {','.join(VARIANTS)}")
     ap.add_argument("--kinds", default=None)
     ap.add_argument("--random", type=int, default=None)
+    ap.add_argument("--seeds", default="0", help="comma list of damage and head-motion seeds (bench/fit.py --seed)")
     ap.add_argument("--method-options", default=None, help="JSON options for the method (bench/fit.py)")
     ap.add_argument("--expressions", default=None, help="comma list: fit only these GTs (e.g. neutral)")
     ap.add_argument("--work", type=Path, default=REPO / "var/zoo")
@@ -170,15 +205,19 @@ def main(argv=None) -> int:
                 argv_fit += ["--view", a.view]
             if a.quick:
                 argv_fit.append("--quick")
-            try:
-                bench_fit.main(argv_fit)
-            except SystemExit as e:  # a rig without a head row: fit it without head motion
-                print(f"{name}: {e}; fitted without head motion", file=sys.stderr)
-                bench_fit.main([x for x in argv_fit if x != "--head-motion"])
+            for seed in a.seeds.split(","):
+                try:
+                    bench_fit.main([*argv_fit, "--seed", seed])
+                except SystemExit as e:  # a rig without a head row: fit it without head motion
+                    print(f"{name}: {e}; fitted without head motion", file=sys.stderr)
+                    bench_fit.main([x for x in argv_fit if x != "--head-motion"] + ["--seed", seed])
             names.append(name)
     rows = [r for r in bench_fit.load_rows(out).values() if r["rig"] in names]
     print("\n## rig zoo: default method, head motion, from neutral; ratio2d: 0 perfect, 1 = neutral\n")
     print(summary(rows, errors))
+    if len({r["rig"].partition("/")[2] for r in rows}) > 1:
+        print("\n## each variant against its base, on the frames both fitted (kind, GT, seed)\n")
+        print(against_base(rows))
     return 1 if errors else 0
 
 

@@ -20,6 +20,29 @@ def test_quick_zoo_prints_one_row_per_variant(tmp_path):
         assert 0 <= float(mean) <= float(worst) and worse.endswith("%") and float(s_frame) > 0
         assert float(drift) >= 0  # the neutral GT was fitted too
     assert (tmp_path / "rigs" / "sample-units_0.1.blend").is_file()
+    paired = proc.stdout.split("## each variant against its base")[1]
+    (row,) = [[c.strip() for c in line.strip("|").split("|")] for line in paired.splitlines()
+              if line.startswith("| sample")]
+    assert row[1] == "units:0.1" and int(row[2]) == 3, paired  # the three fits with a ratio, paired
+
+
+def test_variants_are_set_against_their_base_frame_by_frame():
+    sys.path.insert(0, str(REPO / "bench"))
+    import zoo
+
+    def row(variant, expression, seed, r2d, kind="clean"):
+        return {"rig": f"kaiju/{variant}", "method": "flow", "kind": kind, "expression": expression, "seed": seed,
+                "ratio2d": r2d}
+    base = [row("base", e, s, 0.02 + 0.01 * i) for i, (e, s) in enumerate([("a", 0), ("b", 0), ("a", 1)])]
+    rows = base + [row("same", r["expression"], r["seed"], r["ratio2d"]) for r in base]
+    rows += [row("double", r["expression"], r["seed"], 2 * r["ratio2d"]) for r in base]
+    rows += [row("double", "c", 0, 0.5), row("same", "neutral", 0, None),  # unpaired / without a ratio: left out
+             {"rig": "kaiju/same", "method": "neutral", "kind": "clean", "expression": "a", "seed": 0, "ratio2d": 1}]
+    table = {r[1]: r for r in ([c.strip() for c in line.strip("|").split("|")]
+                               for line in zoo.against_base(rows).splitlines()[2:])}
+    assert table.keys() == {"same", "double"}
+    assert table["same"][2:8] == ["3", "0.030", "0.030", "+0%", "+0% .. +0%", "0.000"]
+    assert table["double"][2:8] == ["3", "0.030", "0.060", "+100%", "+100% .. +100%", "0.030"]
 
 
 def test_generated_rigify_base_rig_is_made_once_and_fitted_with_flow(tmp_path):

@@ -2,7 +2,6 @@
 scale, a head found by structure, a jaw that moves the face only through a weighted child, missing textures."""
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -100,3 +99,16 @@ def test_a_missing_texture_in_a_material_that_meshes_share_is_dropped_once(tmp_p
     run_python(["-c", SHARE_MATERIAL, no_tex, shared], timeout=300)
     reg = _register(shared, tmp_path / "reg")
     assert any("image texture(s) not found" in w for w in reg["warnings"]), reg["warnings"]
+
+
+def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(sample_rig_blend, tmp_path):
+    """Blender's apply-scale scales the bones but not the pose: a neutral with bone locations (an FBX import
+    leaves some) came out of `units:100` 16 mm away from its base (rocketbox_f01), a different neutral."""
+    out = tmp_path / "result.json"
+    variants = ["units:100", "units:0.01", "applied:0.1", "parent_empty", "rotated"]
+    run_python([Path(__file__).with_name("variant_neutral_script.py"), sample_rig_blend, tmp_path, out, *variants],
+               timeout=300)
+    result = json.loads(out.read_text())
+    assert result["offset"] > 1e-3, result  # the posed locations do move the mesh
+    for v in variants:
+        assert result[v] < 1e-5, (v, result)

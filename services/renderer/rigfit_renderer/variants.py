@@ -50,6 +50,9 @@ def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
         o.select_set(True)
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.transform_apply(location=False, rotation=True, scale=True)
+    s = m.to_scale()[0]  # uniform: Blender scales the bones but not the pose, whose locations are in bone units
+    for pb in arm.pose.bones:
+        pb.location = pb.location * s
 
 
 def _units(arm, meshes, s: float) -> None:
@@ -70,11 +73,8 @@ def _parent_empty(arm, meshes) -> None:
     empty = bpy.data.objects.new("RigRoot", None)
     bpy.context.scene.collection.objects.link(empty)
     empty.scale = (0.1, 0.1, 0.1)
-    bpy.context.view_layer.update()
-    for o in _objects(arm, meshes):
-        world = o.matrix_world.copy()
+    for o in _objects(arm, meshes):  # no parent inverse: the empty's scale brings the 10x data back to size
         o.parent = empty
-        o.matrix_world = world
 
 
 def _face_bones(arm, meshes) -> tuple[str, list[str]]:
