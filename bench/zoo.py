@@ -45,7 +45,8 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
              "sumerian_cristine": REPO / "rigs/sumerian_cristine/cristine.gltf",
              "rigify": None}  # generated (base_file): tests/fixtures/make_rigify_rig.py under WORK/rigs
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
-            "jaw_children", "no_head_name", "no_textures", "fbx", "gltf")
+            "jaw_children", "no_head_name", "no_textures", "preserve_volume", "subdivision",
+            "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
 GENERATED = {"rigify": REPO / "tests/fixtures/make_rigify_rig.py"}  # rigs the zoo makes from Blender's metarigs
 NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the

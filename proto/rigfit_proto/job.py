@@ -148,14 +148,14 @@ def parse_options(text: str | dict | None, method: str | None = None) -> JobOpti
 
 def resolve_method(method: str | None, registration) -> str:
     """The method to run: `method` when given, else DEFAULT_METHOD when the registration (a Registration or its
-    dict) has an exact rig model or a control rig's channel model (rig_model.kind "linear" or "quadratic"),
+    dict) has an exact rig model or an approximate one (rig_model.kind "lbs", "linear" or "quadratic"),
     else FALLBACK_METHOD."""
     if method:
         return method
     rm = registration.get("rig_model") if isinstance(registration, dict) else getattr(registration, "rig_model", None)
     exact = rm.get("exact") if isinstance(rm, dict) else getattr(rm, "exact", False)
     kind = rm.get("kind") if isinstance(rm, dict) else getattr(rm, "kind", None)
-    return DEFAULT_METHOD if exact or kind in ("linear", "quadratic") else FALLBACK_METHOD
+    return DEFAULT_METHOD if exact or kind in ("lbs", "linear", "quadratic") else FALLBACK_METHOD
 
 
 # --- frame files -----------------------------------------------------------------------------------------

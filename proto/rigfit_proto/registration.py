@@ -140,9 +140,10 @@ class RigModelCheck(_Open):
     max_error: float  # metres, max over checked poses and vertices of |blender - model|
     tolerance: float | None = None
     reason: str | None = None
-    # a control rig whose LBS model is not exact: the channel model (rigfit_proto.channel_model, kind
-    # "linear" or "quadratic") fitted from Blender's mesh, and its error on held-out random poses. Absent
-    # (never written as null): the LBS model is the rig model.
+    # a rig whose LBS model is not exact: the model fitting uses instead, and its error on held-out random
+    # poses: "lbs" (rig_model.npz as an approximation, a plain rig) or the channel model
+    # (rigfit_proto.channel_model, "linear" or "quadratic") fitted from Blender's mesh. Absent (never written
+    # as null): the exact LBS model, or none (render-only methods).
     kind: Literal["lbs", "linear", "quadratic"] | None = None
     heldout_error: "HeldOutError | None" = None
 
@@ -156,11 +157,11 @@ class RigModelCheck(_Open):
 
     @property
     def fit_model(self) -> str | None:
-        """What a model-based fitter may use: "lbs" (exact rig_model.npz), "linear"/"quadratic"
-        (channel_model.npz), or None (render-only methods)."""
+        """What a model-based fitter may use: "lbs" (rig_model.npz: exact, or an approximation with kind "lbs"),
+        "linear"/"quadratic" (channel_model.npz), or None (render-only methods)."""
         if self.exact:
             return "lbs"
-        return self.kind if self.kind in ("linear", "quadratic") else None
+        return self.kind
 
 
 class HeldOutError(_Open):

@@ -19,6 +19,9 @@ def test_methods_and_defaults():
     assert job.resolve_method(None, {"rig_model": {"exact": True}}) == job.DEFAULT_METHOD
     assert job.resolve_method(None, {}) == job.FALLBACK_METHOD
     assert job.resolve_method("cmaes", {"rig_model": {"exact": True}}) == "cmaes"
+    for kind in ("lbs", "linear", "quadratic"):  # an approximate model registration measured
+        assert job.resolve_method(None, {"rig_model": {"exact": False, "kind": kind}}) == job.DEFAULT_METHOD
+    assert job.resolve_method(None, {"rig_model": {"exact": False}}) == job.FALLBACK_METHOD
 
 
 def test_frame_types_are_disjoint():

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from conftest import RIG_FILES, rigfit_cli, run_python, subprocess_env
+from rigfit_proto.job import resolve_method
 
 
 def _register(rig: Path, out: Path) -> dict:
@@ -21,12 +22,13 @@ def variant(sample_rig_blend, tmp_path_factory):
     root = tmp_path_factory.mktemp("variants")
     done = {}
 
-    def get(name: str, rig: Path = sample_rig_blend) -> dict:
+    def get(name: str, rig: Path = sample_rig_blend, folder: bool = False):
+        """The variant's registration.json; `folder`: (it, the registration's folder)."""
+        out = root / f"{rig.stem}-{name.replace(':', '_')}.blend"
         if (name, rig) not in done:
-            out = root / f"{rig.stem}-{name.replace(':', '_')}.blend"
             run_python(["-m", "rigfit_renderer.variants", rig, name, out], timeout=300)
             done[name, rig] = _register(out, root / f"reg-{out.stem}")
-        return done[name, rig]
+        return (done[name, rig], root / f"reg-{out.stem}") if folder else done[name, rig]
     return get
 
 
@@ -112,3 +114,62 @@ def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(sample
     assert result["offset"] > 1e-3, result  # the posed locations do move the mesh
     for v in variants:
         assert result[v] < 1e-5, (v, result)
+
+
+def test_dual_quaternion_skinning_is_fitted_on_its_lbs_model_as_an_approximation(variant, tmp_path):
+    """Preserve volume (dual quaternions) is not LBS: such a rig was render-only (the approximator: ratio2d
+    1.07 on medium GTs, worse than neutral); its LBS model is close, so flow fits on it and renders correct."""
+    reg, folder = variant("preserve_volume", folder=True)
+    rm = reg["rig_model"]
+    assert not rm["exact"] and "preserve volume" in rm["reason"] and rm["kind"] == "lbs", rm
+    assert 0 < rm["heldout_error"]["mean_face"] < 0.01 and not (folder / "channel_model.npz").exists()
+    assert resolve_method(None, reg) == "flow"
+    assert any("linear blend skinning model as an approximation" in w for w in reg["warnings"])
+    pose = tmp_path / "jaw.json"  # the jaw open 18 degrees about X
+    pose.write_text(json.dumps({"bones": {"jaw": {"rotation_quaternion": [0.9877, 0.1564, 0.0, 0.0]}}}))
+    cli = [str(rigfit_cli())]
+    for args in (["render", folder, "--pose", pose, "--out", tmp_path / "f1.png"],
+                 ["fit", folder, tmp_path / "f1.png", "--out", tmp_path / "anim.json"]):
+        proc = subprocess.run(cli + list(map(str, args)), capture_output=True, text=True, timeout=600,
+                              env=subprocess_env())
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    (frame,) = json.loads((tmp_path / "anim.json").read_text())["frames"]
+    assert frame["bones"]["jaw"]["rotation_quaternion"][1] > 0.12, frame["bones"]["jaw"]  # GT x = 0.156
+
+
+def test_a_subdivision_after_the_armature_is_turned_off_and_named(base, variant):
+    """A Subdivision Surface after the Armature modifier evaluated 4x the vertices the weights hold:
+    registration failed with an IndexError traceback. Now it is off for rigfit, the rig model is exact."""
+    reg = variant("subdivision")
+    assert {c["name"] for c in reg["facial_controls"]} == {c["name"] for c in base["facial_controls"]}
+    assert reg["rig_model"]["exact"], reg["rig_model"]
+    assert any("off for registration and fitting" in w and "Subsurf 'Subdivision'" in w for w in reg["warnings"])
+
+
+MIRROR_FIRST = """
+import sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+o = bpy.data.objects["Eye.L"]
+o.modifiers.new("Mirror", "MIRROR")
+o.modifiers.move(len(o.modifiers) - 1, 0)  # before the Armature modifier
+if sys.argv[3] == "keys":
+    o.shape_key_add(name="Basis")
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
+"""
+
+
+def test_a_mirror_before_the_armature_is_applied_or_refused_in_one_line(sample_rig_blend, tmp_path):
+    for case in ("plain", "keys"):
+        rig = tmp_path / f"mirror-{case}.blend"
+        run_python(["-c", MIRROR_FIRST, sample_rig_blend, rig, case], timeout=300)
+        proc = subprocess.run([str(rigfit_cli()), "register", str(rig), "--out", str(tmp_path / f"reg-{case}")],
+                              capture_output=True, text=True, timeout=300, env=subprocess_env())
+        if case == "plain":
+            assert proc.returncode == 0, proc.stderr[-2000:]
+            reg = json.loads((tmp_path / "reg-plain" / "registration.json").read_text())
+            assert any("applied: Mirror 'Mirror' on 'Eye.L'" in w for w in reg["warnings"]), reg["warnings"]
+        else:
+            assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+            (line,) = [ln for ln in proc.stderr.splitlines() if "error" in ln]
+            assert "Mirror 'Mirror' on 'Eye.L'" in line and "apply them in Blender" in line, line

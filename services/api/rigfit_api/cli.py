@@ -83,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("rig", metavar="RIG_OR_REG", help="a rig file or a registration folder")
     f.add_argument("frames", nargs="+", metavar="FRAME")
     f.add_argument("--out", required=True, metavar="ANIM", help=".json, .fbx, .bvh, .glb or .blend")
-    f.add_argument("--method", metavar="NAME", help="flow (the default for rigs with an exact rig model or a control rig's channel model), approximator (the default for the others), cmaes or autoencoder")
+    f.add_argument("--method", metavar="NAME", help="flow (the default for rigs with an exact or approximate rig model), approximator (the default for the others), cmaes or autoencoder")
     f.add_argument("--workers", type=int, default=2, metavar="N", help="render workers of the embedded pool")
     f.add_argument("--broker", metavar="ADDR", help="use an existing render pool instead of starting one")
     f.add_argument("--curve-dir", metavar="DIR", help="CURVE keys (client.key_secret, broker.key) for --broker")

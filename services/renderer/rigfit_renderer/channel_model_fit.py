@@ -1,7 +1,12 @@
-"""Fit the channel model (rigfit_proto.channel_model) of a control rig from Blender's evaluated mesh.
+"""The rig model of a rig whose LBS model is not exact: that model as an approximation, or the channel model
+(rigfit_proto.channel_model) fitted from Blender's evaluated mesh.
 
-`fit_and_check(folder, reg)` runs at registration on the loaded scene, after the LBS rig model was found not
-exact: per free channel of each facial control (its search space) and per registered shape key, the mesh
+`fit_and_check(folder, reg, support, lbs)` runs at registration on the loaded scene, after the LBS rig model
+was found not exact. Every candidate is checked on HELDOUT_POSES seeded random poses of all channels at once
+(rig_model_export.random_poses, another seed) against Blender, on the face vertices. A plain rig (`lbs_enough`
+given: dual quaternions, B-bones, correctives) keeps its LBS model (kind "lbs") when that is within
+`lbs_enough` face heights on average: it models the head row too, and renders correct the rest. Otherwise, per
+free channel of each facial control (its search space) and per registered shape key, the mesh
 is evaluated at the channel's two sample deltas (channel_model.sample_points: the ends of its range), the
 others neutral. Per vertex that gives a quadratic along the channel (kind "quadratic") and its least-squares
 line through neutral and the samples (kind "linear"). Both are checked on HELDOUT_POSES seeded random poses
@@ -9,7 +14,7 @@ of all channels at once (rig_model_export.random_poses, another seed); the kind 
 on the face vertices is kept, written to `folder/channel_model.npz`, and its error returned
 (registration.json rig_model.kind and heldout_error). Cost: two mesh evaluations per batch of channels
 (`batches`: controls that move disjoint vertices are sampled together) plus the held-out poses. Restores
-the neutral pose.
+the neutral pose. The LBS model, when given, competes with both kinds on the same vertices.
 """
 
 from __future__ import annotations
@@ -22,8 +27,9 @@ import numpy as np
 
 from rigfit_proto.channel_model import ChannelModel, fit_axis, sample_points
 from rigfit_proto.registration import HeldOutError, Registration
+from rigfit_proto.rig_model import RigModel, evaluate
 
-from .rig_model_export import random_poses
+from .rig_model_export import _m4, random_poses
 from .rigdata import evaluated_positions
 
 log = logging.getLogger("rigfit.renderer.channel_model")
@@ -122,11 +128,25 @@ def batches(chans: list[tuple[str, int, float, float]], support: dict[str, np.nd
     return out
 
 
-def fit_and_check(folder, reg: Registration,
-                  support: dict[str, np.ndarray] | None = None) -> tuple[str, HeldOutError, float]:
-    """Fit, choose and save the channel model (module docstring): (kind, held-out error, seconds of it).
-    `support`: {control: (V,) bool, the vertices it moves (registration's probes)}: channels of controls with
-    disjoint supports are sampled in one evaluation, each read on its own support (batches)."""
+def _lbs_at(model: RigModel, poser: _Poser) -> np.ndarray:
+    """The LBS model's world vertices at the pose Blender holds (its channels as `matrix_basis`)."""
+    basis = np.stack([_m4(poser.pb[b].matrix_basis) for b in model.bones])
+    values = {k: float(kb.value) for k, (kb, _, _) in poser.keys.items() if k in set(model.shape_keys)}
+    return np.concatenate(evaluate(model, basis, values))
+
+
+def _held_out(errs: np.ndarray, face: float) -> HeldOutError:
+    mx, mean = float(errs.max(initial=0.0)), float(errs.mean()) if errs.size else 0.0
+    return HeldOutError(poses=len(errs), max_m=mx, mean_m=mean, max_face=mx / face, mean_face=mean / face)
+
+
+def fit_and_check(folder, reg: Registration, support: dict[str, np.ndarray] | None = None,
+                  lbs: RigModel | None = None, lbs_enough: float | None = None) -> tuple[str, HeldOutError, float]:
+    """Choose the rig model (module docstring): (kind, its held-out error, seconds); a channel model chosen is
+    saved to folder. `support`: {control: (V,) bool, the vertices it moves (registration's probes)}: channels of
+    controls with disjoint supports are sampled in one evaluation, each read on its own support (batches).
+    `lbs`: the exported LBS model (None: it failed); `lbs_enough`: face heights of mean error that keep it
+    without sampling the channels (None: always sample, as for a control rig)."""
     import time
 
     t0 = time.perf_counter()
@@ -137,6 +157,20 @@ def fit_and_check(folder, reg: Registration,
     try:
         poser.set({})
         v0 = evaluated_positions(meshes)
+        held = _heldout_deltas(reg, poser)
+        truth, lbs_pred = [], []
+        for d in held:
+            poser.set(d)
+            truth.append(evaluated_positions(meshes))
+            if lbs is not None:
+                lbs_pred.append(_lbs_at(lbs, poser))
+        if lbs is not None and lbs_enough is not None:
+            face_rows = np.flatnonzero(np.stack([np.linalg.norm(t - v0, axis=1) for t in truth]).max(0)
+                                       > MOVE_TOL * face)
+            errs = np.stack([np.linalg.norm(p - t, axis=1)[face_rows] for p, t in zip(lbs_pred, truth)])
+            log.info("LBS model: held-out max %.4g m, mean %.4g m", errs.max(initial=0.0), errs.mean() if errs.size else 0)
+            if (errs.mean() if errs.size else 0.0) <= lbs_enough * face:
+                return "lbs", _held_out(errs, face), time.perf_counter() - t0
         sampled: dict[int, list[tuple[float, np.ndarray]]] = {i: [] for i in range(len(chans))}
         for members in batches(chans, support):
             for k in range(2):
@@ -155,11 +189,6 @@ def fit_and_check(folder, reg: Registration,
             moved = np.stack([v - v0 for _, v in samples])  # (S, V, 3)
             lin.append(np.tensordot(ds, moved, axes=1) / float(ds @ ds))  # least-squares slope through 0
         log.info("channel model: %d channels sampled in %d evaluations", len(chans), 2 * len(batches(chans, support)))
-        truth = []
-        held = _heldout_deltas(reg, poser)
-        for d in held:
-            poser.set(d)
-            truth.append(evaluated_positions(meshes))
     finally:
         poser.restore()
         evaluated_positions(meshes)
@@ -184,13 +213,15 @@ def fit_and_check(folder, reg: Registration,
     results = {}
     for kind in ("linear", "quadratic"):
         m = model(kind)
-        errs = np.stack([np.linalg.norm(m.evaluate(d) - t, axis=1)[rows] for d, t in zip(held, truth)])
-        results[kind] = (m, errs)
-        log.info("channel model %s: held-out max %.4g m, mean %.4g m", kind, errs.max(initial=0.0),
+        results[kind] = (m, np.stack([np.linalg.norm(m.evaluate(d) - t, axis=1)[rows] for d, t in zip(held, truth)]))
+    if lbs is not None:
+        results["lbs"] = (None, np.stack([np.linalg.norm(p - t, axis=1)[rows] for p, t in zip(lbs_pred, truth)]))
+    for kind, (_, errs) in results.items():
+        log.info("%s model: held-out max %.4g m, mean %.4g m", kind, errs.max(initial=0.0),
                  errs.mean() if errs.size else 0.0)
-    kind = min(results, key=lambda k: (float(results[k][1].mean()) if results[k][1].size else 0.0, k != "linear"))
+    order = ("lbs", "linear", "quadratic")  # ties: the model with the head row, then the simpler one
+    kind = min(results, key=lambda k: (float(results[k][1].mean()) if results[k][1].size else 0.0, order.index(k)))
     m, errs = results[kind]
-    m.save(folder)
-    mx, mean = float(errs.max(initial=0.0)), float(errs.mean()) if errs.size else 0.0
-    err = HeldOutError(poses=len(held), max_m=mx, mean_m=mean, max_face=mx / face, mean_face=mean / face)
-    return kind, err, time.perf_counter() - t0
+    if m is not None:
+        m.save(folder)
+    return kind, _held_out(errs, face), time.perf_counter() - t0

@@ -3,8 +3,8 @@
 Supported: .blend, .fbx, .glb, .gltf, .vrm (a glTF file), or a .zip holding exactly one of them with
 its textures/buffers. Contract: `import_rig` leaves the current bpy session holding only that rig,
 the chosen armature identified, its skinned meshes listed and all animation detached (the pose is
-kept as imported, never reset to rest). Bad input raises RigImportError with a one-line message
-that says what to do.
+kept as imported, never reset to rest), each mesh evaluating to its own vertices (topology.py). Bad
+input raises RigImportError with a one-line message that says what to do.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import bpy
 from rigfit_proto.errors import untraced
 
 from .errors import RigImportError
+from .topology import keep_vertex_count
 from .uri_guard import check_gltf_refs
 
 RIG_EXTENSIONS = (".blend", ".fbx", ".glb", ".gltf", ".vrm")
@@ -242,4 +243,5 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     ids = [arm, *[bpy.data.objects[m] for m in meshes]]
     ids += [bpy.data.objects[m].data.shape_keys for m in meshes if bpy.data.objects[m].data.shape_keys]
     detach_animation(ids)
+    warnings += keep_vertex_count(meshes)
     return ImportedRig(source=src, sha256=digest, armature=arm.name, skinned_meshes=meshes, warnings=warnings)

@@ -38,6 +38,7 @@ from .rig_facts import bone_facts
 from .rigdata import bone_tree, evaluated_positions, mesh_weights, own_weight, subtree_weight
 
 log = logging.getLogger("rigfit.renderer.registration")
+LBS_ENOUGH = 0.01  # face heights of mean held-out error within which a plain rig's inexact LBS model is kept
 SUPPORT_TOL = 0.01  # of the probe tolerance: a vertex a control's probe moves more is in its support
 
 
@@ -276,8 +277,8 @@ def export_rig_model(out: Path, reg: Registration, support: dict | None = None) 
     except Exception as e:  # noqa: BLE001 - the model is an optional accelerator: never fail a registration
         log.exception("rig model export failed")
         reg.rig_model = RigModelCheck(exact=False, max_error=1e9, reason=scrub_paths(f"export failed: {e}")[:300])
-    if not reg.rig_model.exact and (reg.model_extra or {}).get("control_rig") is not None:
-        fit_channel_model(out, reg, support)
+    if not reg.rig_model.exact:
+        fit_approximate_model(out, reg, support)
     if not reg.rig_model.exact and reg.rig_model.kind is None:
         reg.warnings.append(f"rig model not exact (render-only fitting methods): {reg.rig_model.reason}")
     reg.warnings = [scrub_paths(w) for w in reg.warnings]  # file names only: never where they lie here
@@ -286,23 +287,28 @@ def export_rig_model(out: Path, reg: Registration, support: dict | None = None) 
     reg.save(out)
 
 
-def fit_channel_model(out: Path, reg: Registration, support: dict | None) -> None:
-    """A control rig whose LBS model is not exact: fit channel_model.npz from Blender's mesh and record its
-    kind and held-out error in reg.rig_model (channel_model_fit.py; a failure leaves the rig render-only).
-    `support`: per control the vertices its probe moved (controls with disjoint ones are sampled together)."""
+def fit_approximate_model(out: Path, reg: Registration, support: dict | None) -> None:
+    """A rig whose LBS model is not exact: choose the model fitting uses instead (channel_model_fit.py: the LBS
+    model itself where it is close enough on a plain rig, else the channel model fitted from Blender's mesh)
+    and record its kind and held-out error in reg.rig_model; a failure leaves the rig render-only. `support`:
+    per control the vertices its probe moved (controls with disjoint ones are sampled together)."""
+    from rigfit_proto.rig_model import RigModel
+
     from .channel_model_fit import fit_and_check
 
+    control_rig = (reg.model_extra or {}).get("control_rig") is not None
     try:
-        kind, err, seconds = fit_and_check(out, reg, support)
+        lbs = RigModel.load(out) if reg.rig_model.max_error < 1e9 else None
+        kind, err, seconds = fit_and_check(out, reg, support, lbs, None if control_rig else LBS_ENOUGH)
     except Exception as e:  # noqa: BLE001 - an optional accelerator: never fail a registration
-        log.exception("channel model fit failed")
-        reg.warnings.append(scrub_paths(f"channel model not fitted (render-only fitting methods): {e}")[:300])
+        log.exception("approximate rig model failed")
+        reg.warnings.append(scrub_paths(f"no approximate rig model (render-only fitting methods): {e}")[:300])
         return
     reg.rig_model.kind, reg.rig_model.heldout_error = kind, err
-    log.info("channel model: %s, held-out max %.3g m mean %.3g m (%.2f s)", kind, err.max_m, err.mean_m, seconds)
-    reg.warnings.append(f"rig model not exact ({reg.rig_model.reason}): fitting uses a {kind} channel model "
-                        f"instead (held-out error: mean {err.mean_face:.2%}, max {err.max_face:.2%} of the "
-                        "face height)")
+    log.info("rig model: %s, held-out max %.3g m mean %.3g m (%.2f s)", kind, err.max_m, err.mean_m, seconds)
+    what = "its linear blend skinning model as an approximation" if kind == "lbs" else f"a {kind} channel model"
+    reg.warnings.append(f"rig model not exact ({reg.rig_model.reason}): fitting uses {what} (held-out error: "
+                        f"mean {err.mean_face:.2%}, max {err.max_face:.2%} of the face height)")
 
 
 def render_maps(out: Path, engine: BlenderEngine, rig: Loaded, probed: ctl.Probed,

@@ -373,4 +373,24 @@ def export_and_check(folder: str | Path, reg: Registration) -> RigModelCheck:
                        f"(tolerance {tol:.3g} m)")
     exact = not reasons
     return RigModelCheck(exact=exact, max_error=err if math.isfinite(err) else 1e9, tolerance=tol,
-                         reason=None if exact else "; ".join(reasons))
+                         reason=None if exact else "; ".join(grouped(reasons)))
+
+
+def grouped(reasons: list[str]) -> list[str]:
+    """Reasons of the form "mesh 'NAME': what" that several meshes share, said once, naming up to 3 meshes."""
+    order, meshes = [], {}
+    for r in reasons:
+        m = re.fullmatch(r"mesh ('[^']*'|\"[^\"]*\"): (.*)", r)
+        key = m.group(2) if m else r
+        if key not in meshes:
+            order.append(key)
+            meshes[key] = []
+        if m:
+            meshes[key].append(m.group(1))
+    out = []
+    for key in order:
+        names = meshes[key]
+        more = f" and {len(names) - 3} more" if len(names) > 3 else ""
+        out.append(key if not names else f"mesh {names[0]}: {key}" if len(names) == 1 else
+                   f"meshes {', '.join(names[:3])}{more}: {key}")
+    return out

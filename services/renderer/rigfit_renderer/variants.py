@@ -15,6 +15,8 @@ about size) and changes one thing a rig from another pipeline may do differently
 | `jaw_children` | the jaw's weights moved to a new child bone: the jaw carries none and moves the face through it |
 | `no_head_name` | every bone whose name says "head" renamed: the head must be found by structure |
 | `no_textures` | every image texture points at a file that is not there |
+| `subdivision` | a Subdivision Surface modifier after each mesh's Armature modifier (more vertices evaluated) |
+| `preserve_volume` | the Armature modifiers skin with dual quaternions (Blender's "Preserve Volume"): not LBS |
 | `fbx`, `gltf` | an export through Blender's FBX / glTF exporter (OUT's suffix) |
 """
 
@@ -33,7 +35,7 @@ from .importer import import_rig
 from .rigdata import bone_tree, mesh_weights
 
 VARIANTS = ("units", "applied", "rotated", "parent_empty", "posed", "jaw_children", "no_head_name", "no_textures",
-            "fbx", "gltf")
+            "preserve_volume", "subdivision", "fbx", "gltf")
 
 
 def _objects(arm, meshes):
@@ -133,6 +135,19 @@ def _no_textures(arm, meshes) -> None:
             img.filepath = f"//missing_textures/{bpy.path.clean_name(img.name)}.png"
 
 
+def _preserve_volume(meshes) -> None:
+    for m in meshes:
+        for md in bpy.data.objects[m].modifiers:
+            if md.type == "ARMATURE":
+                md.use_deform_preserve_volume = True
+
+
+def _subdivision(meshes) -> None:
+    for m in meshes:
+        md = bpy.data.objects[m].modifiers.new("Subdivision", "SUBSURF")
+        md.levels = md.render_levels = 1
+
+
 def make_variant(rig: Path, variant: str, out: Path) -> None:
     name, _, arg = variant.partition(":")
     if name not in VARIANTS:
@@ -147,6 +162,7 @@ def make_variant(rig: Path, variant: str, out: Path) -> None:
          "rotated": lambda: _rotated(arm, meshes), "parent_empty": lambda: _parent_empty(arm, meshes),
          "posed": lambda: _posed(arm, meshes), "jaw_children": lambda: _jaw_children(arm, meshes),
          "no_head_name": lambda: _no_head_name(arm, meshes), "no_textures": lambda: _no_textures(arm, meshes),
+         "preserve_volume": lambda: _preserve_volume(meshes), "subdivision": lambda: _subdivision(meshes),
          "fbx": lambda: None, "gltf": lambda: None}[name]()
         bpy.context.view_layer.update()
         out.parent.mkdir(parents=True, exist_ok=True)

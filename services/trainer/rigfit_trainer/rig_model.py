@@ -6,8 +6,8 @@ differentiable (linear blend skinning + shape keys, rigfit_proto.rig_model's ref
     world = trm(u)                               # u (B, C, 6) in [0, 1] (bone rows, key rows) -> (B, V, 3)
     px = trm.project(world)                      # (B, V, 2), pixel (0, 0) top-left
 
-Use it only where registration.json `rig_model.exact` is true (a control rig may have channel_model.py's
-model instead; else fall back to render-only methods).
+Use it where registration.json `rig_model.exact` is true, or `rig_model.kind` is "lbs" (an approximation that
+registration measured; renders correct it). Otherwise channel_model.py's model, or render-only methods.
 u maps to channels as ControlSpace does: d = lo + clip(u, 0, 1) * (hi - lo) on free axes (0 elsewhere);
 bone rows: location = neutral_loc + d[:3], rotation = q_neutral * q(Euler XYZ d[3:] degrees); matrix_basis =
 T(location) R(rotation) S(neutral scale). Bones that are not controls keep their neutral basis; only the

@@ -3,8 +3,8 @@ a 2D stabilisation of the head, render-in-the-loop refinement.
 
     Method(RegContext.load(reg_dir), passes=8).fit(target, space, render, budget, init=u0)
 
-Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true, or for a
-control rig `channel_model.npz` with `rig_model.kind` "linear" / "quadratic"), found through the registration
+Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true or
+`rig_model.kind` "lbs", or `channel_model.npz` with `rig_model.kind` "linear" / "quadratic"), found through the registration
 context (methods.base.RegContext; pipeline.build_method passes it). Without a context, or for a rig with
 neither, the method refuses with ValueError (use "approximator").
 Options: methods/flow_options.py (FlowOptions; pixel lengths are of a 256-pixel frame, scaled to the registration's).

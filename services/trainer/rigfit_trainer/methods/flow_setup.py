@@ -1,7 +1,7 @@
 """Method flow's per-rig setup (cached per registration folder and control space) and its image-space helpers.
 
 `setup_for(ctx, space)` checks the registration (a methods.base.RegContext) has a rig model flow can use, the
-exact LBS model or a control rig's channel model (ValueError otherwise, naming what to do), and returns a
+exact LBS model or an approximate one (rig_model.kind: the LBS model itself, or the channel model) (ValueError otherwise, naming what to do), and returns a
 FlowSetup: the torch model of the space (rig_model.TorchRigModel or channel_model.TorchChannelModel), the face vertices (some facial control
 moves them), the rigid ones (no facial control moves them: what the 2D stabilisation is measured on), the
 static ones (not the head either: the body, the camera's anchor when the head is fitted), the face height,
@@ -134,7 +134,7 @@ class FlowSetup:
 
 def setup_for(ctx, space: ControlSpace) -> FlowSetup:
     """The cached FlowSetup of a registration context, after checking it has a rig model flow can use
-    (ValueError otherwise): the exact LBS model (rig_model.npz, rig_model.exact), or for a control rig the
+    (ValueError otherwise): the LBS model (rig_model.npz: rig_model.exact, or rig_model.kind "lbs"), or the
     channel model (channel_model.npz, rig_model.kind "linear" or "quadratic")."""
     if ctx is None:
         raise ValueError("method flow needs a rig model and the registration context it comes with "
@@ -152,7 +152,7 @@ def setup_for(ctx, space: ControlSpace) -> FlowSetup:
                f"rig_model.exact is false ({rm.reason or 'max error ' + format(rm.max_error, '.2g') + ' m'})"
                if kind is None else f"{npz.name} is missing (register again)")
         raise ValueError(f"method flow needs an exact rig model (rig_model.npz and registration.json "
-                         f"rig_model.exact) or a control rig's channel model: {why}: use approximator")
+                         f"rig_model.exact) or an approximate one (rig_model.kind): {why}: use approximator")
     camera = json.dumps(ctx.registration.camera.model_dump(), sort_keys=True)  # pixels follow the camera
     key = (str(folder.resolve()), kind, npz.stat().st_mtime_ns, camera, tuple(space.names),
            space.lo.tobytes(), space.hi.tobytes(), np.asarray(getattr(space, "key_neutral", ())).tobytes())
