@@ -134,8 +134,7 @@ class RigRun:
         self.cache = args.work / "work" / name
         # ground truths from the bones-only space (random / hand GTs as in runs before shape-key rows)
         keep = getattr(args, "expressions", None) or (QUICK_EXPRESSIONS if args.quick else None)
-        self.gts = targets.ground_truths(name, self.reg_dir, self.reg, ControlSpace(self.reg, shape_keys=False),
-                                         args.random, args.seed, self.cache, keep)
+        self.gts = self._ground_truths(name, args, keep)
         if head is not None:  # every GT also moves the head: seeded, within 30% of the head row's range
             hr = self.space.head_row
             moved = []
@@ -173,6 +172,20 @@ class RigRun:
                       f"({self.encoder.meta['renders']} renders, {self.encoder.meta['seconds_train']:.0f} s training)",
                       file=sys.stderr)
 
+
+    def _ground_truths(self, name: str, args, keep) -> list:
+        """The rig's GTs in the bones-only space (random / hand GTs as in runs before shape-key rows); a variant
+        (`rig/variant` with `rig/base` in targets.RIGS) gets its base's, transferred (targets.transferred_gts)."""
+        space = ControlSpace(self.reg, shape_keys=False)
+        rig, _, variant = name.partition("/")
+        if variant in ("", "base") or f"{rig}/base" not in targets.RIGS:
+            return targets.ground_truths(name, self.reg_dir, self.reg, space, args.random, args.seed, self.cache, keep)
+        base = f"{rig}/base"
+        base_dir = targets.register(base, args.work)
+        base_space = ControlSpace(Registration.load(base_dir), shape_keys=False)
+        gts = targets.ground_truths(base, base_dir, Registration.load(base_dir), base_space, args.random, args.seed,
+                                    args.work / "work" / base, keep)
+        return targets.transferred_gts(gts, base_space, space)
     def neutral_img(self) -> np.ndarray:
         if self._neutral_img is None:
             self.target(0, "clean")

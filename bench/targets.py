@@ -266,6 +266,24 @@ def ground_truths(name: str, reg_dir: Path, reg, space, n_random: int, seed: int
     return random_gts(space, n_random, seed) + gts + [GT("neutral", "neutral", Pose(), space.neutral())]
 
 
+def transferred_gts(gts: list[GT], space, to_space) -> list[GT]:
+    """Another rig's GTs in `to_space` (the same character: a variant of the rig `space` belongs to): each GT's u
+    copied row by row where the row's name is in both spaces (rows only one has stay neutral), its pose made in
+    `to_space`; GTs without a u (shape-key poses) are kept as they are. A variant is then fitted to the same
+    expressions as its base, not to GTs of its own probing, whose choices flip on float noise."""
+    out = []
+    for g in gts:
+        if g.u is None:
+            out.append(g)
+            continue
+        u = to_space.neutral()
+        for i, name in enumerate(space.names):
+            if name in to_space.names:
+                u[to_space.names.index(name)] = g.u[i]
+        out.append(GT(g.name, g.set, to_space.to_pose(u), u))
+    return out
+
+
 # -- images ----------------------------------------------------------------------------------------------
 def damage(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(H, W, 3) uint8 RGB -> the same with deepfake-like damage (every amount drawn from rng):

@@ -180,6 +180,7 @@ def main(argv=None) -> int:
     errors: dict[str, str] = {}
     names = []
     for rig in rigs:
+        targets.RIGS[f"{rig}/base"] = variant_file(rig, "base", a.work)  # a variant's GTs are its base's
         for variant in variants:
             if not applies(rig, variant):
                 continue

@@ -59,3 +59,29 @@ def test_generated_rigify_base_rig_is_made_once_and_fitted_with_flow(tmp_path):
                               ({"exact": False, "max_error": 0.1}, "approximator")):
         (reg / "registration.json").write_text(__import__("json").dumps({"rig_model": rig_model}))
         assert zoo.default_method(reg) == method
+
+
+def test_a_variant_is_given_its_base_rigs_ground_truths_row_by_row():
+    import numpy as np
+
+    sys.path.insert(0, str(REPO / "bench"))
+    import targets
+
+    class Space:  # what transferred_gts uses of a ControlSpace
+        def __init__(self, names):
+            self.names = names
+
+        def neutral(self):
+            return np.full((len(self.names), 6), 0.5)
+
+        def to_pose(self, u):
+            return {n: tuple(row) for n, row in zip(self.names, u)}
+
+    base, variant = Space(["jaw", "lip", "brow"]), Space(["lip", "jaw", "bone_000"])
+    u = base.neutral()
+    u[0, 3], u[1, 1], u[2, 5] = 0.9, 0.1, 0.7
+    keys = targets.GT("vrm_a", "shapekeys", "pose", None)
+    (jaw, vrm) = targets.transferred_gts([targets.GT("jaw-medium", "region", "pose", u), keys], base, variant)
+    assert vrm is keys and jaw.name == "jaw-medium" and jaw.set == "region"
+    np.testing.assert_array_equal(jaw.u, [u[1], u[0], np.full(6, 0.5)])  # by name; a row only one has: neutral
+    assert jaw.pose == variant.to_pose(jaw.u)
