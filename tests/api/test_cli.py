@@ -179,3 +179,19 @@ def test_flag_wins_over_environment(registrations):
 def test_unknown_head_bone_from_environment_is_named(tmp_path):
     proc = rigfit("register", KAIJU, "--out", tmp_path / "o", RIGFIT_HEAD_BONE="Nope")
     assert_clean_error(proc, "'Nope'")
+
+
+def test_an_unexpected_error_is_one_line_and_debug_shows_its_traceback(monkeypatch, capsys):
+    """A bug reached by some file (registration's IndexError on a subdivided mesh, now fixed) printed a
+    traceback with server paths; every error is one line, and --debug still raises."""
+    from rigfit_api import cli
+
+    def bug(args):
+        raise KeyError("/srv/secret/rig.blend")
+    monkeypatch.setattr(cli, "_run", bug)
+    assert cli.main(["keys", "list"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("rigfit: error: internal error (KeyError: "), err
+    assert "/srv/secret" not in err and "rig.blend" in err and "--debug" in err and "Traceback" not in err
+    with pytest.raises(KeyError):
+        cli.main(["keys", "list", "--debug"])

@@ -14,7 +14,7 @@ import logging
 import os
 import sys
 
-from rigfit_proto.errors import RigfitError
+from rigfit_proto.errors import RigfitError, scrub_paths
 
 from . import __version__
 
@@ -269,12 +269,13 @@ def _guarded(args: argparse.Namespace) -> int:
         print(f"rigfit: error: rigfit {args.command} needs the {package} package, which is not installed",
               file=sys.stderr)
         return 1
-    except Exception as e:  # noqa: BLE001 - the boundary: typed errors become one line, bugs keep a traceback
-        if not isinstance(e, (RigfitError, ValueError, OSError)) and not type(e).__module__.startswith("zmq"):
-            raise
+    except Exception as e:  # noqa: BLE001 - the boundary: every error is one line; --debug shows the traceback
         if args.debug:
             raise
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if not isinstance(e, (RigfitError, ValueError, OSError)) and not type(e).__module__.startswith("zmq"):
+            msg = (f"internal error ({type(e).__name__}: {scrub_paths(msg)[:200]}): run it again with --debug "
+                   "for the traceback, and report it with the file if you can")
         print(f"rigfit: error: {msg}", file=sys.stderr)
         return 1
 
