@@ -12,7 +12,7 @@ registration, ground truths and targets of bench/targets.py (base: every set but
 --random adds: hand-made expressions, one region at a time at three sizes, VRM presets, the neutral frame; kinds
 clean, degraded, warped; a variant: the medium-size region GTs and the neutral frame, clean and degraded), and
 the fits of bench/fit.py (one embedded pool) with the rig's default method (`flow` when the registration's rig
-model is exact, else `approximator`) and the `neutral` pseudo-method, from the neutral pose, with the default
+model is exact or approximate, else `approximator`) and the `neutral` pseudo-method, from the neutral pose, with the default
 budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults. Rows go to --out (JSONL, resumable,
 bench/fit.py's format; rig names are `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and
 worst, the share of frames worse than neutral (ratio2d > 1), the mean ratio2d of the medium region GTs (what
@@ -46,7 +46,7 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
              "rigify": None}  # generated (base_file): tests/fixtures/make_rigify_rig.py under WORK/rigs
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
             "jaw_children", "no_head_name", "no_textures", "preserve_volume", "subdivision",
-            "fbx", "gltf")
+            "bone_parented", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
 GENERATED = {"rigify": REPO / "tests/fixtures/make_rigify_rig.py"}  # rigs the zoo makes from Blender's metarigs
 NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the
@@ -84,8 +84,12 @@ def variant_file(rig: str, variant: str, work: Path) -> Path:
     return out
 
 
+RIGID_PARTS = {"sample"}  # rigs with a mesh weighted wholly to one bone (its eyeballs): bone_parented applies
+
+
 def applies(rig: str, variant: str) -> bool:
-    return not ((variant == "no_textures" and rig not in TEXTURED) or (variant == "jaw_children" and rig in NO_JAW))
+    return not ((variant == "no_textures" and rig not in TEXTURED) or (variant == "jaw_children" and rig in NO_JAW)
+                or (variant == "bone_parented" and rig not in RIGID_PARTS))
 
 
 def default_method(reg_dir: Path) -> str:
@@ -128,16 +132,17 @@ def against_base(rows: list[dict], n_boot: int = 4000) -> str:
     """Each variant against its base rig on the frames both fitted with a ratio (same kind, GT and seed): the two
     means, the variant's relative to the base's, a 90% bootstrap interval of it (frames resampled in pairs),
     the mean absolute difference per frame, and the worst frame of each."""
-    fits: dict[tuple[str, str], dict[tuple, float]] = {}
+    fits: dict[tuple[str, str, str], dict[tuple, float]] = {}
     for r in rows:
         if r["method"] != "neutral" and "error" not in r and r.get("ratio2d") is not None:
             rig, _, variant = r["rig"].partition("/")
-            fits.setdefault((rig, variant), {})[r["kind"], r["expression"], int(r["seed"])] = r["ratio2d"]
-    head = ["rig", "variant", "frames", "base_mean", "variant_mean", "relative", "90% interval", "mean_abs_diff",
+            fits.setdefault((rig, variant, r["method"]), {})[r["kind"], r["expression"], int(r["seed"])] = r["ratio2d"]
+    head = ["rig", "variant", "method", "frames", "base_mean", "variant_mean", "relative", "90% interval",
+            "mean_abs_diff",
             "worst base / variant"]
     lines = []
-    for (rig, variant), fit in sorted(fits.items()):
-        base = fits.get((rig, "base"))
+    for (rig, variant, method), fit in sorted(fits.items()):
+        base = fits.get((rig, "base", method))
         keys = sorted(fit.keys() & base.keys()) if base and variant != "base" else []
         if not keys:
             continue
@@ -145,7 +150,7 @@ def against_base(rows: list[dict], n_boot: int = 4000) -> str:
         pick = np.random.default_rng(0).integers(0, len(keys), size=(n_boot, len(keys)))
         rel = v[pick].mean(1) / np.maximum(b[pick].mean(1), 1e-9) - 1
         lo, hi = np.percentile(rel, [5, 95])
-        lines.append([rig, variant, str(len(keys)), f"{b.mean():.3f}", f"{v.mean():.3f}",
+        lines.append([rig, variant, method, str(len(keys)), f"{b.mean():.3f}", f"{v.mean():.3f}",
                       f"{v.mean() / max(b.mean(), 1e-9) - 1:+.0%}", f"{lo:+.0%} .. {hi:+.0%}",
                       f"{np.abs(v - b).mean():.3f}", f"{b.max():.3f} / {v.max():.3f}"])
     return _table(head, lines)

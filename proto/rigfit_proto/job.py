@@ -7,7 +7,8 @@ none of them imports another for it. Pydantic only: no numpy, no torch, no bpy.
   "smoothing": 0..1, "expressiveness": 0..2, "head_motion": true|false, "method_options": {...}}, parsed once
   at the edge by `parse_options` (JSON text or a dict; raises OptionError with code option_unsupported for an
   unknown name, bad_options for anything else wrong). `method` left out means DEFAULT_METHOD ("flow") for a
-  rig with an exact rig model and FALLBACK_METHOD ("approximator", render-only) otherwise: `resolve_method`.
+  rig with an exact or approximate rig model and FALLBACK_METHOD ("approximator", render-only) otherwise:
+  `resolve_method`.
   `smoothing` > 0 smooths the finished sequence (rigfit_proto.smoothing, zero-phase). `head_motion` (default
   true) fits the head bone's rotation and location beside the facial controls and exports them; false fits
   the face only. `method_options` may not name what a method takes from the registration (its registration
@@ -33,7 +34,7 @@ from .pose import validation_summary
 # --- methods and options ---------------------------------------------------------------------------------
 
 METHODS = ("approximator", "cmaes", "autoencoder", "flow")
-DEFAULT_METHOD = "flow"  # for rigs with an exact rig model (registration.json rig_model.exact)
+DEFAULT_METHOD = "flow"  # for rigs with an exact rig model (rig_model.exact) or an approximate one (rig_model.kind)
 FALLBACK_METHOD = "approximator"  # for the others
 DEFAULT_BUDGET = {"renders": 300, "seconds": 120.0}
 MAX_DEPTH = 32  # nesting of the options JSON (method_options included); deeper is refused

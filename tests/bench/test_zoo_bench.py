@@ -23,7 +23,7 @@ def test_quick_zoo_prints_one_row_per_variant(tmp_path):
     paired = proc.stdout.split("## each variant against its base")[1]
     (row,) = [[c.strip() for c in line.strip("|").split("|")] for line in paired.splitlines()
               if line.startswith("| sample")]
-    assert row[1] == "units:0.1" and int(row[2]) == 3, paired  # the three fits with a ratio, paired
+    assert row[1] == "units:0.1" and row[2] == "flow" and int(row[3]) == 3, paired  # the three fits with a ratio, paired
 
 
 def test_variants_are_set_against_their_base_frame_by_frame():
@@ -41,8 +41,8 @@ def test_variants_are_set_against_their_base_frame_by_frame():
     table = {r[1]: r for r in ([c.strip() for c in line.strip("|").split("|")]
                                for line in zoo.against_base(rows).splitlines()[2:])}
     assert table.keys() == {"same", "double"}
-    assert table["same"][2:8] == ["3", "0.030", "0.030", "+0%", "+0% .. +0%", "0.000"]
-    assert table["double"][2:8] == ["3", "0.030", "0.060", "+100%", "+100% .. +100%", "0.030"]
+    assert table["same"][2:9] == ["flow", "3", "0.030", "0.030", "+0%", "+0% .. +0%", "0.000"]
+    assert table["double"][2:9] == ["flow", "3", "0.030", "0.060", "+100%", "+100% .. +100%", "0.030"]
 
 
 def test_generated_rigify_base_rig_is_made_once_and_fitted_with_flow(tmp_path):

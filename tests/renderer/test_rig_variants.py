@@ -143,7 +143,7 @@ def test_a_subdivision_after_the_armature_is_turned_off_and_named(base, variant)
     reg = variant("subdivision")
     assert {c["name"] for c in reg["facial_controls"]} == {c["name"] for c in base["facial_controls"]}
     assert reg["rig_model"]["exact"], reg["rig_model"]
-    assert any("off for registration and fitting" in w and "Subsurf 'Subdivision'" in w for w in reg["warnings"])
+    assert any("off for registration, fitting" in w and "Subsurf 'Subdivision'" in w for w in reg["warnings"])
 
 
 MIRROR_FIRST = """
@@ -173,3 +173,12 @@ def test_a_mirror_before_the_armature_is_applied_or_refused_in_one_line(sample_r
             assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
             (line,) = [ln for ln in proc.stderr.splitlines() if "error" in ln]
             assert "Mirror 'Mirror' on 'Eye.L'" in line and "apply them in Blender" in line, line
+
+
+def test_meshes_parented_to_bones_are_skinned_to_them(base, variant):
+    """Eyeballs parented to their bones (no Armature modifier) were invisible to rigfit: the eye bones moved
+    nothing it saw and were left out (15 controls of 17). They are skinned rigidly at import: the same motion."""
+    reg, folder = variant("bone_parented", folder=True)
+    assert [c["name"] for c in reg["facial_controls"]] == [c["name"] for c in base["facial_controls"]]
+    assert {"Eye.L", "Eye.R"} <= set(reg["skinned_meshes"]) and reg["rig_model"]["exact"], reg["rig_model"]
+    assert any("parented to a bone are skinned to it" in w and "Eye.L (eye.L)" in w for w in reg["warnings"])

@@ -168,8 +168,9 @@ def fit_and_check(folder, reg: Registration, support: dict[str, np.ndarray] | No
             face_rows = np.flatnonzero(np.stack([np.linalg.norm(t - v0, axis=1) for t in truth]).max(0)
                                        > MOVE_TOL * face)
             errs = np.stack([np.linalg.norm(p - t, axis=1)[face_rows] for p, t in zip(lbs_pred, truth)])
-            log.info("LBS model: held-out max %.4g m, mean %.4g m", errs.max(initial=0.0), errs.mean() if errs.size else 0)
-            if (errs.mean() if errs.size else 0.0) <= lbs_enough * face:
+            log.info("LBS model: held-out max %.4g m, mean %.4g m", errs.max(initial=0.0),
+                     errs.mean() if errs.size else 0.0)
+            if face_rows.size and errs.mean() <= lbs_enough * face:  # no face vertex moved: nothing measured
                 return "lbs", _held_out(errs, face), time.perf_counter() - t0
         sampled: dict[int, list[tuple[float, np.ndarray]]] = {i: [] for i in range(len(chans))}
         for members in batches(chans, support):

@@ -3,8 +3,9 @@
 Supported: .blend, .fbx, .glb, .gltf, .vrm (a glTF file), or a .zip holding exactly one of them with
 its textures/buffers. Contract: `import_rig` leaves the current bpy session holding only that rig,
 the chosen armature identified, its skinned meshes listed and all animation detached (the pose is
-kept as imported, never reset to rest), each mesh evaluating to its own vertices (topology.py). Bad
-input raises RigImportError with a one-line message that says what to do.
+kept as imported, never reset to rest), meshes parented to bones skinned to them (rigid.py), each mesh
+evaluating to its own vertices (topology.py). Bad input raises RigImportError with a one-line message
+that says what to do.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import bpy
 from rigfit_proto.errors import untraced
 
 from .errors import RigImportError
+from .rigid import skin_rigid_children
 from .topology import keep_vertex_count
 from .uri_guard import check_gltf_refs
 
@@ -229,6 +231,8 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     if len(arm.data.bones) > MAX_BONES:
         raise RigImportError(f"armature {arm.name!r} in {src.name} has {len(arm.data.bones)} bones (limit {MAX_BONES}): "
                              "send the character's own rig, without extra armature data")
+    rigid = skin_rigid_children(arm)
+    topology = keep_vertex_count(_deformed_vertices(arm)[0])
     meshes, nverts = _deformed_vertices(arm)
     if nverts > MAX_VERTICES:
         raise RigImportError(f"the meshes armature {arm.name!r} deforms in {src.name} have {nverts} vertices "
@@ -236,12 +240,12 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     if nverts == 0:
         raise RigImportError(f"armature {arm.name!r} in {src.name} deforms no mesh (no mesh has an Armature "
                              "modifier on it): rigfit needs a skinned character")
-    warnings = list(fenced)
+    warnings = list(fenced) + rigid
     if len(arms) > 1:
         warnings.append(f"{len(arms)} armatures found; using {arm.name!r} (deforms {nverts} vertices); "
                         "pass --armature NAME to choose another")
     ids = [arm, *[bpy.data.objects[m] for m in meshes]]
     ids += [bpy.data.objects[m].data.shape_keys for m in meshes if bpy.data.objects[m].data.shape_keys]
     detach_animation(ids)
-    warnings += keep_vertex_count(meshes)
+    warnings += topology
     return ImportedRig(source=src, sha256=digest, armature=arm.name, skinned_meshes=meshes, warnings=warnings)

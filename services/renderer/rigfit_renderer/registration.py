@@ -301,8 +301,7 @@ def fit_approximate_model(out: Path, reg: Registration, support: dict | None) ->
         lbs = RigModel.load(out) if reg.rig_model.max_error < 1e9 else None
         kind, err, seconds = fit_and_check(out, reg, support, lbs, None if control_rig else LBS_ENOUGH)
     except Exception as e:  # noqa: BLE001 - an optional accelerator: never fail a registration
-        log.exception("approximate rig model failed")
-        reg.warnings.append(scrub_paths(f"no approximate rig model (render-only fitting methods): {e}")[:300])
+        log.exception("approximate rig model failed: %s", e)  # the rig stays render-only (its warning follows)
         return
     reg.rig_model.kind, reg.rig_model.heldout_error = kind, err
     log.info("rig model: %s, held-out max %.3g m mean %.3g m (%.2f s)", kind, err.max_m, err.mean_m, seconds)

@@ -15,6 +15,7 @@ about size) and changes one thing a rig from another pipeline may do differently
 | `jaw_children` | the jaw's weights moved to a new child bone: the jaw carries none and moves the face through it |
 | `no_head_name` | every bone whose name says "head" renamed: the head must be found by structure |
 | `no_textures` | every image texture points at a file that is not there |
+| `bone_parented` | each mesh weighted wholly to one bone (eyeballs) parented to that bone instead of skinned |
 | `subdivision` | a Subdivision Surface modifier after each mesh's Armature modifier (more vertices evaluated) |
 | `preserve_volume` | the Armature modifiers skin with dual quaternions (Blender's "Preserve Volume"): not LBS |
 | `fbx`, `gltf` | an export through Blender's FBX / glTF exporter (OUT's suffix) |
@@ -29,13 +30,14 @@ from pathlib import Path
 
 import bpy
 import mathutils
+import numpy as np
 
 from . import naming, structure
 from .importer import import_rig
 from .rigdata import bone_tree, mesh_weights
 
 VARIANTS = ("units", "applied", "rotated", "parent_empty", "posed", "jaw_children", "no_head_name", "no_textures",
-            "preserve_volume", "subdivision", "fbx", "gltf")
+            "preserve_volume", "subdivision", "bone_parented", "fbx", "gltf")
 
 
 def _objects(arm, meshes):
@@ -77,6 +79,7 @@ def _parent_empty(arm, meshes) -> None:
     empty.scale = (0.1, 0.1, 0.1)
     for o in _objects(arm, meshes):  # no parent inverse: the empty's scale brings the 10x data back to size
         o.parent = empty
+        o.matrix_parent_inverse.identity()
 
 
 def _face_bones(arm, meshes) -> tuple[str, list[str]]:
@@ -148,6 +151,26 @@ def _subdivision(meshes) -> None:
         md.levels = md.render_levels = 1
 
 
+def _bone_parented(arm, meshes) -> None:
+    done = 0
+    for mw in mesh_weights(arm, meshes):
+        whole = [b for i, b in enumerate(mw.bones) if np.all(mw.weights[:, i] > 1 - 1e-6)]
+        obj = bpy.data.objects[mw.mesh]
+        if not whole or obj.data.shape_keys is not None:
+            continue
+        bpy.context.view_layer.update()
+        world = obj.matrix_world.copy()
+        for md in [m for m in obj.modifiers if m.type == "ARMATURE"]:
+            obj.modifiers.remove(md)
+        obj.vertex_groups.clear()
+        obj.parent, obj.parent_type, obj.parent_bone = arm, "BONE", whole[0]
+        bpy.context.view_layer.update()
+        obj.matrix_world = world
+        done += 1
+    if not done:
+        raise SystemExit("no mesh is weighted to one bone alone")
+
+
 def make_variant(rig: Path, variant: str, out: Path) -> None:
     name, _, arg = variant.partition(":")
     if name not in VARIANTS:
@@ -163,6 +186,7 @@ def make_variant(rig: Path, variant: str, out: Path) -> None:
          "posed": lambda: _posed(arm, meshes), "jaw_children": lambda: _jaw_children(arm, meshes),
          "no_head_name": lambda: _no_head_name(arm, meshes), "no_textures": lambda: _no_textures(arm, meshes),
          "preserve_volume": lambda: _preserve_volume(meshes), "subdivision": lambda: _subdivision(meshes),
+         "bone_parented": lambda: _bone_parented(arm, meshes),
          "fbx": lambda: None, "gltf": lambda: None}[name]()
         bpy.context.view_layer.update()
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,64 @@
+"""Meshes parented to a bone (eyeballs, teeth, a hat): rigid parts that move with their bone.
+
+rigfit sees a character through the meshes the armature skins (weights, probes, the rig model). A mesh
+parented to a bone has no Armature modifier, so its bone (an eye bone, most often) moved nothing rigfit could
+see and was left out of the facial controls. `skin_rigid_children(arm)` runs on the imported scene and makes
+each such mesh skinned instead, with the same motion at every pose: its vertices in the armature's rest
+space, all of them weighted 1 to the bone, under an Armature modifier, the object at the armature's place.
+Skipped (left as they are): meshes that already have an Armature modifier, that hold vertex groups of other
+deform bones, or whose bone carries weights of other meshes while it does not deform, and every mesh of an
+armature whose modifiers use bone envelopes (a bone made deforming would move them). The studio's scene is
+not touched: the animation rigfit writes moves bones.
+"""
+
+from __future__ import annotations
+
+import bpy
+import mathutils
+
+
+def _weighted_elsewhere(arm, bone: str, skip) -> bool:
+    for o in bpy.data.objects:
+        if o is skip or o.type != "MESH" or not any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers):
+            continue
+        g = o.vertex_groups.get(bone)
+        if g is not None and any(x.group == g.index and x.weight > 0 for v in o.data.vertices for x in v.groups):
+            return True
+    return False
+
+
+def skin_rigid_children(arm) -> list[str]:
+    """Skin the meshes parented to bones of `arm` (module docstring); returns the warnings."""
+    if any(m.type == "ARMATURE" and m.object == arm and m.use_bone_envelopes
+           for o in bpy.data.objects if o.type == "MESH" for m in o.modifiers):
+        return []
+    bpy.context.view_layer.update()
+    deform = {b.name for b in arm.data.bones if b.use_deform}
+    done = []
+    for obj in [o for o in bpy.data.objects if o.type == "MESH" and o.parent == arm and o.parent_type == "BONE"]:
+        name = obj.parent_bone
+        if (name not in arm.data.bones or any(m.type == "ARMATURE" for m in obj.modifiers)
+                or any(g.name in deform and g.name != name for g in obj.vertex_groups)
+                or (name not in deform and _weighted_elsewhere(arm, name, obj))):
+            continue
+        pose, rest = arm.pose.bones[name].matrix, arm.data.bones[name].matrix_local
+        to_rest = rest @ pose.inverted() @ arm.matrix_world.inverted() @ obj.matrix_world  # data -> rest space
+        if obj.data.users > 1:
+            obj.data = obj.data.copy()
+        obj.data.transform(to_rest, shape_keys=True)
+        obj.parent, obj.parent_type = arm, "OBJECT"
+        obj.matrix_parent_inverse = mathutils.Matrix.Identity(4)
+        obj.matrix_basis = mathutils.Matrix.Identity(4)
+        group = obj.vertex_groups.get(name) or obj.vertex_groups.new(name=name)
+        group.add(range(len(obj.data.vertices)), 1.0, "REPLACE")
+        arm.data.bones[name].use_deform = True
+        deform.add(name)
+        md = obj.modifiers.new("Armature", "ARMATURE")
+        md.object = arm
+        obj.modifiers.move(len(obj.modifiers) - 1, 0)
+        done.append(f"{obj.name} ({name})")
+    bpy.context.view_layer.update()
+    if not done:
+        return []
+    return [f"meshes parented to a bone are skinned to it, rigidly, for fitting: {', '.join(done[:6])}"
+            f"{' and more' if len(done) > 6 else ''}"]
