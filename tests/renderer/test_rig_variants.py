@@ -103,13 +103,14 @@ def test_a_missing_texture_in_a_material_that_meshes_share_is_dropped_once(tmp_p
     assert any("image texture(s) not found" in w for w in reg["warnings"]), reg["warnings"]
 
 
-def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(sample_rig_blend, tmp_path):
+@pytest.mark.parametrize("rig", ["sample", "rocketbox_f01"])  # object scale 1, and 0.01 (an FBX in cm)
+def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(rig, sample_rig_blend, tmp_path):
     """Blender's apply-scale scales the bones but not the pose: a neutral with bone locations (an FBX import
     leaves some) came out of `units:100` 16 mm away from its base (rocketbox_f01), a different neutral."""
     out = tmp_path / "result.json"
     variants = ["units:100", "units:0.01", "applied:0.1", "parent_empty", "rotated"]
-    run_python([Path(__file__).with_name("variant_neutral_script.py"), sample_rig_blend, tmp_path, out, *variants],
-               timeout=300)
+    path = sample_rig_blend if rig == "sample" else RIG_FILES[rig]
+    run_python([Path(__file__).with_name("variant_neutral_script.py"), path, tmp_path, out, *variants], timeout=300)
     result = json.loads(out.read_text())
     assert result["offset"] > 1e-3, result  # the posed locations do move the mesh
     for v in variants:

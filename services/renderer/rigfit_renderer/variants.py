@@ -49,13 +49,14 @@ def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
     afterwards only when the caller puts the inverse back as an object transform."""
     for o in _objects(arm, meshes):
         o.matrix_world = m @ o.matrix_world
+    bpy.context.view_layer.update()
+    s = arm.matrix_world.to_scale()[0]  # what the apply bakes into the bones (uniform), not only m's part
     bpy.ops.object.select_all(action="DESELECT")
     for o in [arm, *(bpy.data.objects[n] for n in meshes)]:
         o.select_set(True)
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.transform_apply(location=False, rotation=True, scale=True)
-    s = m.to_scale()[0]  # uniform: Blender scales the bones but not the pose, whose locations are in bone units
-    for pb in arm.pose.bones:
+    for pb in arm.pose.bones:  # Blender scales the bones but not the pose, whose locations are in bone units
         pb.location = pb.location * s
 
 
