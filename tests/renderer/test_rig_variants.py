@@ -183,3 +183,39 @@ def test_meshes_parented_to_bones_are_skinned_to_them(base, variant):
     assert [c["name"] for c in reg["facial_controls"]] == [c["name"] for c in base["facial_controls"]]
     assert {"Eye.L", "Eye.R"} <= set(reg["skinned_meshes"]) and reg["rig_model"]["exact"], reg["rig_model"]
     assert any("parented to a bone are skinned to it" in w and "Eye.L (eye.L)" in w for w in reg["warnings"])
+
+
+def test_shape_keys_a_driver_sets_or_that_are_muted_are_not_fitted(sample_rig_blend, tmp_path):
+    """A corrective the jaw drives was registered as a fittable key: setting it did nothing in Blender (the
+    driver wins) while the rig model moved vertices with it. It is left to its driver, and the rig model says
+    what it cannot reproduce."""
+    rig = tmp_path / "keys.blend"
+    run_python([Path(__file__).with_name("driven_keys_script.py"), sample_rig_blend, rig], timeout=300)
+    reg = _register(rig, tmp_path / "reg")
+    assert [k["name"] for k in reg["shape_keys"]] == ["Smile"], reg["shape_keys"]
+    assert any("driven by the rig are not fitted" in w and "Skin/JawCorrective" in w for w in reg["warnings"])
+    rm = reg["rig_model"]
+    assert not rm["exact"] and "drivers on shape keys" in rm["reason"] and rm.get("kind"), rm
+
+
+ARMATURE_PARENT = """
+import sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+for o in bpy.data.objects:
+    if o.type == "MESH":
+        for md in [m for m in o.modifiers if m.type == "ARMATURE"]:
+            o.modifiers.remove(md)
+        o.parent_type = "ARMATURE"  # Blender deforms it through its parent (no modifier)
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
+"""
+
+
+def test_meshes_deformed_through_an_armature_parent_register_as_skinned(base, sample_rig_blend, tmp_path):
+    """An old-style rig (parent type ARMATURE, no Armature modifier) was refused: "deforms no mesh"."""
+    rig = tmp_path / "armature-parent.blend"
+    run_python(["-c", ARMATURE_PARENT, sample_rig_blend, rig], timeout=300)
+    reg = _register(rig, tmp_path / "reg")
+    assert [c["name"] for c in reg["facial_controls"]] == [c["name"] for c in base["facial_controls"]]
+    assert reg["rig_model"]["exact"] and "Skin" in reg["skinned_meshes"], reg["rig_model"]
+    assert any("through their armature parent" in w for w in reg["warnings"]), reg["warnings"]

@@ -3,9 +3,9 @@
 Supported: .blend, .fbx, .glb, .gltf, .vrm (a glTF file), or a .zip holding exactly one of them with
 its textures/buffers. Contract: `import_rig` leaves the current bpy session holding only that rig,
 the chosen armature identified, its skinned meshes listed and all animation detached (the pose is
-kept as imported, never reset to rest), meshes parented to bones skinned to them (rigid.py), each mesh
-evaluating to its own vertices (topology.py). Bad input raises RigImportError with a one-line message
-that says what to do.
+kept as imported, never reset to rest), meshes parented to bones or deformed through an armature parent
+skinned (rigid.py), each mesh evaluating to its own vertices (topology.py). Bad input raises RigImportError
+with a one-line message that says what to do.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import bpy
 from rigfit_proto.errors import untraced
 
 from .errors import RigImportError
-from .rigid import skin_rigid_children
+from .rigid import add_deform_modifiers, skin_rigid_children
 from .topology import keep_vertex_count
 from .uri_guard import check_gltf_refs
 
@@ -218,6 +218,7 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     _run_import(rig_file, workdir)
     fenced = fence_external_files(rig_file.parent)
 
+    legacy = add_deform_modifiers()
     arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
     if not arms:
         raise RigImportError(f"{src.name} has no armature: rigfit needs a bone rig (an Armature object)")
@@ -240,7 +241,7 @@ def import_rig(path: str | Path, workdir: str | Path, armature: str | None = Non
     if nverts == 0:
         raise RigImportError(f"armature {arm.name!r} in {src.name} deforms no mesh (no mesh has an Armature "
                              "modifier on it): rigfit needs a skinned character")
-    warnings = list(fenced) + rigid
+    warnings = list(fenced) + legacy + rigid
     if len(arms) > 1:
         warnings.append(f"{len(arms)} armatures found; using {arm.name!r} (deforms {nverts} vertices); "
                         "pass --armature NAME to choose another")

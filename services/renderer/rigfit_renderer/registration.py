@@ -90,7 +90,7 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         if not facial:
             rig.warnings.append(f"no facial controls found below {head.bone!r}: only head motion can be fitted "
                                 "(pass --include REGEX or --head-bone NAME if the face has bones elsewhere)")
-        shape_keys = find_shape_keys(rig.meshes)
+        shape_keys = find_shape_keys(rig.meshes, rig.warnings)
         settings = prepare_surfaces(rig, head)
         reg = document(rig_path, rig, head, probed, framing, facial, shape_keys, settings)
         is_control_rig = control_rig.looks_like_control_rig(facts)
@@ -196,11 +196,26 @@ def frame(rig: Loaded, head: Head, probed: ctl.Probed, resolution: int) -> Frami
                                    resolution=(resolution, resolution)))
 
 
-def find_shape_keys(meshes: list[str]) -> list[ShapeKey]:
-    """Every shape key of the skinned meshes but each mesh's basis, with its slider range."""
-    return [ShapeKey(mesh=m, name=kb.name, range=(kb.slider_min, kb.slider_max))
-            for m in meshes if bpy.data.objects[m].data.shape_keys
-            for kb in bpy.data.objects[m].data.shape_keys.key_blocks[1:]]
+def find_shape_keys(meshes: list[str], warnings: list[str] | None = None) -> list[ShapeKey]:
+    """Every shape key of the skinned meshes with its slider range, but each mesh's basis, muted keys and keys
+    whose value a driver sets (a corrective the bones drive: setting it does nothing; the rig model check sees
+    it instead). Driven keys are named in `warnings`."""
+    out, driven = [], []
+    for m in meshes:
+        key = bpy.data.objects[m].data.shape_keys
+        if key is None:
+            continue
+        ad = key.animation_data
+        paths = {fc.data_path for fc in ad.drivers} if ad else set()
+        for kb in key.key_blocks[1:]:
+            if f'key_blocks["{kb.name}"].value' in paths:
+                driven.append(f"{m}/{kb.name}")
+            elif not kb.mute:
+                out.append(ShapeKey(mesh=m, name=kb.name, range=(kb.slider_min, kb.slider_max)))
+    if driven and warnings is not None:
+        warnings.append(f"shape keys driven by the rig are not fitted (its bones set them): {', '.join(driven[:6])}"
+                        f"{f' and {len(driven) - 6} more' if len(driven) > 6 else ''}")
+    return out
 
 
 def prepare_surfaces(rig: Loaded, head: Head) -> RenderSettings:

@@ -1,4 +1,6 @@
-"""Meshes parented to a bone (eyeballs, teeth, a hat): rigid parts that move with their bone.
+"""Meshes an armature moves without an Armature modifier: parented to a bone (eyeballs, teeth, a hat: rigid
+parts that move with their bone), or to the armature itself as its deform parent (Blender's old "virtual"
+Armature modifier, parent type ARMATURE).
 
 rigfit sees a character through the meshes the armature skins (weights, probes, the rig model). A mesh
 parented to a bone has no Armature modifier, so its bone (an eye bone, most often) moved nothing rigfit could
@@ -7,8 +9,10 @@ each such mesh skinned instead, with the same motion at every pose: its vertices
 space, all of them weighted 1 to the bone, under an Armature modifier, the object at the armature's place.
 Skipped (left as they are): meshes that already have an Armature modifier, that hold vertex groups of other
 deform bones, or whose bone carries weights of other meshes while it does not deform, and every mesh of an
-armature whose modifiers use bone envelopes (a bone made deforming would move them). The studio's scene is
-not touched: the animation rigfit writes moves bones.
+armature whose modifiers use bone envelopes (a bone made deforming would move them). `add_deform_modifiers()`
+gives each mesh with an armature deform parent the Armature modifier Blender evaluates for it (vertex groups)
+and makes the parent a plain object parent: the same deformation, now visible as a skinned mesh. The
+studio's scene is not touched: the animation rigfit writes moves bones.
 """
 
 from __future__ import annotations
@@ -25,6 +29,25 @@ def _weighted_elsewhere(arm, bone: str, skip) -> bool:
         if g is not None and any(x.group == g.index and x.weight > 0 for v in o.data.vertices for x in v.groups):
             return True
     return False
+
+
+def add_deform_modifiers() -> list[str]:
+    """Meshes with an armature deform parent get its Armature modifier (module docstring); returns a warning."""
+    done = []
+    for obj in bpy.data.objects:
+        if (obj.type != "MESH" or obj.parent is None or obj.parent.type != "ARMATURE" or obj.parent_type != "ARMATURE"
+                or any(m.type == "ARMATURE" for m in obj.modifiers)):
+            continue
+        md = obj.modifiers.new("Armature", "ARMATURE")
+        md.object, md.use_vertex_groups, md.use_bone_envelopes = obj.parent, True, False
+        obj.modifiers.move(len(obj.modifiers) - 1, 0)
+        obj.parent_type = "OBJECT"
+        done.append(obj.name)
+    bpy.context.view_layer.update()
+    if not done:
+        return []
+    return [f"meshes deformed through their armature parent (no Armature modifier) get one: {', '.join(done[:6])}"
+            f"{' and more' if len(done) > 6 else ''}"]
 
 
 def skin_rigid_children(arm) -> list[str]:
