@@ -5,7 +5,7 @@
         [--kinds clean,degraded,warped] [--random N] [--seeds 0,1,2] [--work var/zoo] [--out var/zoo/fit.jsonl]
 
 Rigs: the sample rig, every rig of rigs/ (README there) and `rigify`, a Rigify control rig with its face generated
-from Blender's human metarig (tests/fixtures/make_rigify_rig.py, made once under WORK/rigs). Variants (rigfit_renderer.variants, made once under
+from Blender's human metarig (tests/fixtures/make_rigify_rig.py --face, made once under WORK/rigs). Variants (rigfit_renderer.variants, made once under
 WORK/rigs): `base` (the file as it is) and each variant of VARIANTS that applies to the rig (`no_textures` only
 where it has image textures, `jaw_children` only where a bone is named like a jaw). Per rig x variant: the
 registration, ground truths and targets of bench/targets.py (base: every set but uniform random poses, which
@@ -48,7 +48,7 @@ VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rota
             "jaw_children", "no_head_name", "no_textures", "preserve_volume", "subdivision",
             "bone_parented", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
-GENERATED = {"rigify": REPO / "tests/fixtures/make_rigify_rig.py"}  # rigs the zoo makes from Blender's metarigs
+GENERATED = {"rigify": [REPO / "tests/fixtures/make_rigify_rig.py", "--face"]}  # rigs made from Blender's metarigs
 NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the
 # head; godette has no jaw bone (its mouth is shape keys)
 
@@ -60,7 +60,7 @@ def base_file(rig: str, work: Path) -> Path:
     out = work / "rigs" / f"{rig}.blend"
     if not out.is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
-        proc = subprocess.run([sys.executable, str(GENERATED[rig]), "--out", str(out)], capture_output=True,
+        proc = subprocess.run([sys.executable, *map(str, GENERATED[rig]), "--out", str(out)], capture_output=True,
                               text=True, timeout=600)
         if proc.returncode != 0 or not out.is_file():
             lines = [ln for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
