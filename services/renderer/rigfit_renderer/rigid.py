@@ -7,9 +7,10 @@ parented to a bone has no Armature modifier, so its bone (an eye bone, most ofte
 see and was left out of the facial controls. `skin_rigid_children(arm)` runs on the imported scene and makes
 each such mesh skinned instead, with the same motion at every pose: its vertices in the armature's rest
 space, all of them weighted 1 to the bone, under an Armature modifier, the object at the armature's place.
-Skipped (left as they are): meshes that already have an Armature modifier, that hold vertex groups of other
-deform bones, or whose bone carries weights of other meshes while it does not deform, and every mesh of an
-armature whose modifiers use bone envelopes (a bone made deforming would move them). `add_deform_modifiers()`
+Skipped (left as they are): meshes with child objects (they follow the bone through it), meshes that already
+have an Armature modifier, that hold vertex groups of other deform bones, or whose bone carries weights of
+other meshes while it does not deform, and every mesh of an armature whose modifiers use bone envelopes (a
+bone made deforming would move them). `add_deform_modifiers()`
 gives each mesh with an armature deform parent the Armature modifier Blender evaluates for it (vertex groups)
 and makes the parent a plain object parent: the same deformation, now visible as a skinned mesh. The
 studio's scene is not touched: the animation rigfit writes moves bones.
@@ -60,7 +61,7 @@ def skin_rigid_children(arm) -> list[str]:
     done = []
     for obj in [o for o in bpy.data.objects if o.type == "MESH" and o.parent == arm and o.parent_type == "BONE"]:
         name = obj.parent_bone
-        if (name not in arm.data.bones or any(m.type == "ARMATURE" for m in obj.modifiers)
+        if (name not in arm.data.bones or obj.children or any(m.type == "ARMATURE" for m in obj.modifiers)
                 or any(g.name in deform and g.name != name for g in obj.vertex_groups)
                 or (name not in deform and _weighted_elsewhere(arm, name, obj))):
             continue
