@@ -29,7 +29,8 @@ Each pass:
    structure tensor (window `tensor_sigma`): textureless skin weighs ~0, an edge constrains only its normal.
 3. stabilise (`similarity` 1; with a head row see below): S from the rigid vertices' flow alone (Huber
    IRLS, linear in S; flow_frame.anchor_fit). Solving S jointly with the controls lets expressions leak into
-   it; rigid vertices cannot smile. With fewer than 20 usable rigid points S stays as it is.
+   it; rigid vertices cannot smile. With fewer than 20 usable rigid points S stays as it is, but for a shift
+   the solve points' flow agrees on (`frame_agree`): that is the frame's (Method._frame), and S takes it.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
@@ -367,6 +368,10 @@ class Method:
                     if was is None and frame is not None:  # held when the first flow measured it
                         held = hold and k == 0
                     if frame is not None and (held or was is None):  # else the solve moved S from there
+                        stab = np.concatenate([frame[:2], cur_sim[2:]])
+                elif not s.has_head and rigid is not None and len(rigid[0]) < 20 and o.similarity > 0:
+                    frame = self._frame(frame, cur_sim)  # S is held: too few anchors in view to measure it,
+                    if frame is not None:  # but a shift the whole face agrees on is the frame's
                         stab = np.concatenate([frame[:2], cur_sim[2:]])
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
