@@ -49,7 +49,7 @@ RIGS = {"sample": REPO / "var/sample/sample_rig.blend",
         "godette": REPO / "rigs/godette/Godette_vrm_v4.vrm"}
 BIN = Path(sys.executable).parent
 MOVE_TOL = 1e-4  # face heights: a probed channel moves a vertex
-CACHE_VERSION = b"faces/2"  # part of every vertex-cache key: bump when the npz contents change
+CACHE_VERSION = b"faces/3"  # part of every vertex-cache key: bump when the npz contents change
 
 # name, terms: (control regex, direction (image right, image up) or "out" for x, fraction, channels, side).
 # A term sets one channel per matching control and never re-sets a channel an earlier term of the recipe set.

@@ -90,3 +90,37 @@ def test_pure_functions_on_synthetic_points():
     assert metric.ratio3d(depth_only, gt, neutral) == pytest.approx(3.0)
     assert math.isnan(metric.ratio3d(fit, neutral, neutral))
     assert metric.project(np.zeros((1, 3)), cam)[0] == pytest.approx([50.0, 50.0])
+
+
+TINY_KEY = """
+import sys
+import bpy
+bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+skin = bpy.data.objects["Skin"]
+skin.shape_key_add(name="Basis")
+kb = skin.shape_key_add(name="Tiny", from_mix=False)
+for v in kb.data:  # 1e-7 m on the body, 1 cm on the chin: only the chin is moved by the key
+    v.co.y -= 0.01 if v.co.z < 1.53 and v.co.y < -0.03 else 1e-7
+bpy.ops.wm.save_as_mainfile(filepath=sys.argv[2])
+"""
+
+
+def test_face_vertices_of_a_shape_key_do_not_depend_on_the_meshs_units(sample_rig_blend, tmp_path):
+    """A key's offsets are in the mesh's own units: compared with face heights as they were, a rig in cm
+    (rocketbox_f01) counted 3,804 face vertices where the same rig in metres counted 985."""
+    from conftest import rigfit_cli, subprocess_env
+    import subprocess
+
+    rig, poses = tmp_path / "tiny.blend", tmp_path / "poses.json"
+    run_python(["-c", TINY_KEY, sample_rig_blend, rig], timeout=300)
+    run_python(["-m", "rigfit_renderer.variants", rig, "units:0.01", tmp_path / "tiny-cm.blend"], timeout=300)
+    poses.write_text(json.dumps([{}]))
+    counts = []
+    for name in ("tiny", "tiny-cm"):
+        reg = tmp_path / f"reg-{name}"
+        proc = subprocess.run([str(rigfit_cli()), "register", str(tmp_path / f"{name}.blend"), "--out", str(reg)],
+                              capture_output=True, text=True, timeout=300, env=subprocess_env())
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        run_python(["-m", "rigfit_renderer.metric", reg, poses, tmp_path / f"{name}.npz"], timeout=120)
+        counts.append(metric.load_face_set(tmp_path / f"{name}.npz").vertices.shape[1])
+    assert counts[0] == counts[1], counts

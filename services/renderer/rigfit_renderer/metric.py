@@ -12,7 +12,8 @@ Two halves:
   The face-vertex rule (fixed per registration, independent of the poses):
     1. a vertex whose summed normalised deform weight of the facial controls AND all their descendant bones is
        > 0 (so an unweighted jaw that moves weighted children still counts);
-    2. plus every vertex that a registered shape key moves (|key.co - relative_key.co| > 1e-6 face heights);
+    2. plus every vertex that a registered shape key moves (|key.co - relative_key.co| > 1e-6 face heights, the
+       offset taken to world units through the mesh object's transform: a mesh in cm is not 100x as mobile);
     3. plus, for a control whose whole subtree carries no weight (a control-rig control acting through
        constraints), every vertex that moving one of its free channels to the top of its range moves by more
        than 1e-4 face heights (one evaluation per free channel).
@@ -182,7 +183,8 @@ def _face_mask(reg, arm, meshes: list[str], engine) -> np.ndarray:
         co, ref = (np.empty(len(b.data) * 3) for b in (kb, kb.relative_key))
         kb.data.foreach_get("co", co)
         kb.relative_key.data.foreach_get("co", ref)
-        moved = np.linalg.norm((co - ref).reshape(-1, 3), axis=1) > KEY_TOL * fh
+        world = np.asarray(obj.matrix_world, np.float64)[:3, :3]  # key offsets are in the mesh's own units
+        moved = np.linalg.norm((co - ref).reshape(-1, 3) @ world.T, axis=1) > KEY_TOL * fh
         i = meshes.index(sk.mesh)
         mask[offsets[i]:offsets[i + 1]] |= moved
     unweighted = [c for c in reg.facial_controls
