@@ -158,6 +158,12 @@ def test_head_row_of_the_sample_rig(registered, tmp_path, caplog):
     assert "head_motion" in caplog.text and "rig model" in caplog.text
     assert head_for(reg, folder, parse_options('{"head_motion": false}')) is None
     assert head_for(reg, folder, parse_options(None)) == head
+    # a parent scaled in the pose (the neck at 2x): the head's size doubles in armature space, and so does a
+    # unit of its location: the range, in location units, stays (it was 2x, 4x the motion in the world)
+    scaled = dataclasses.replace(model, bone_basis=model.bone_basis.copy())
+    scaled.bone_basis[model.bone_index("neck"), :3, :3] *= 2.0
+    scaled.save(copy)
+    np.testing.assert_allclose(head_row(reg, copy).hi[:2], head.hi[:2], rtol=1e-6)
     # a connected head bone: Blender ignores its location, so the row's location is locked
     connected = Registration.model_validate({**reg.model_dump(), "head_channels": {"use_connect": True,
                                                                                    "use_local_location": True}})

@@ -50,7 +50,7 @@ def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
     for o in _objects(arm, meshes):
         o.matrix_world = m @ o.matrix_world
     bpy.context.view_layer.update()
-    s = arm.matrix_world.to_scale()[0]  # what the apply bakes into the bones (uniform), not only m's part
+    s = arm.matrix_basis.to_scale()[0]  # what the apply bakes into the bones (uniform; not a parent's scale)
     bpy.ops.object.select_all(action="DESELECT")
     for o in [arm, *(bpy.data.objects[n] for n in meshes)]:
         o.select_set(True)

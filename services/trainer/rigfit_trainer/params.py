@@ -30,7 +30,7 @@ location = its translation, rotation = the quaternion of its rotation part with 
 Its search space (bone-local axes; rigs orient their head bones differently, so no axis is privileged):
 rotation HEAD_ROTATION_DEG (35 degrees) each way on X, Y and Z; location HEAD_LOCATION_FRACTION (0.15) of the
 head's size each way on each axis. The npz holds no bone lengths, so the size is the largest extent (armature
-units, the unit of pose-bone locations) of the neutral mesh's vertices that the head bone and the bones below
+units, taken to pose-location units through the head's parents: 1:1 unless one is scaled) of the neutral mesh's vertices that the head bone and the bones below
 it deform (subtree weight >= 0.5, else > 0, else all vertices): the registration's `face_height`, measured in
 armature space. With an orthographic camera (every registration's), a location axis within about 25 degrees of
 the view direction (|cos| > HEAD_DEPTH_COS) is locked: moving the head along it does not change the image, so no
@@ -168,12 +168,15 @@ def head_row(reg: Registration, reg_dir: str | Path, why: list[str] | None = Non
     pts = pts @ inv_arm[:3, :3].T + inv_arm[:3, 3]
     pts = pts[pick] if pick.any() else pts
     size = float(np.ptp(pts, axis=0).max()) if len(pts) else 0.0
-    d = np.full(3, HEAD_LOCATION_FRACTION * size)
+    to_arm = (pose_matrices(model)[b] @ np.linalg.inv(basis))[:3, :3]  # location units -> armature space
+    unit = np.linalg.norm(to_arm, axis=0)  # armature units per location unit: 1 unless a parent is scaled
+    unit[np.abs(unit - 1.0) < 1e-5] = 1.0  # float noise of the pose matrices: the range exactly as unscaled
+    d = HEAD_LOCATION_FRACTION * size / np.maximum(unit, 1e-12)
     channels = (reg.model_extra or {}).get("head_channels") or {}
     if channels.get("use_connect") or channels.get("use_local_location") is False:
         d[:] = 0.0  # Blender ignores (connected) or applies in armature space (non-local) the head's location
     if reg.camera.type == "ORTHO":  # the axes the location moves along, in world space, against the view
-        frame = model.armature_world[:3, :3] @ (pose_matrices(model)[b] @ np.linalg.inv(basis))[:3, :3]
+        frame = model.armature_world[:3, :3] @ to_arm
         frame = frame / np.maximum(np.linalg.norm(frame, axis=0), 1e-12)
         view = -np.asarray(reg.camera.matrix_world, np.float64)[:3, 2]
         d[np.abs(view @ frame) / max(np.linalg.norm(view), 1e-12) > HEAD_DEPTH_COS] = 0.0
