@@ -12,7 +12,7 @@ def test_quick_zoo_prints_one_row_per_variant(tmp_path):
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "zoo.py"), "--quick", "--work", str(tmp_path)],
                           cwd=REPO, capture_output=True, text=True, timeout=900, env=dict(os.environ))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    table = proc.stdout.split("## rig zoo")[1]
+    table = proc.stdout.split("## rig zoo")[1].split("## each variant against its base")[0]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in table.splitlines() if line.startswith("| sample")]
     assert {r[1] for r in rows} == {"base", "units:0.1"}, table
     for rig, variant, method, kind, n, mean, worst, worse, medium, drift, s_frame in rows:
