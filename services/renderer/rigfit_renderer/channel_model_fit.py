@@ -27,9 +27,9 @@ import numpy as np
 
 from rigfit_proto.channel_model import ChannelModel, fit_axis, sample_points
 from rigfit_proto.registration import HeldOutError, Registration
-from rigfit_proto.rig_model import RigModel, evaluate
+from rigfit_proto.rig_model import RigModel
 
-from .rig_model_export import _m4, random_poses
+from .rig_model_export import model_at, random_poses
 from .rigdata import evaluated_positions
 
 log = logging.getLogger("rigfit.renderer.channel_model")
@@ -128,13 +128,6 @@ def batches(chans: list[tuple[str, int, float, float]], support: dict[str, np.nd
     return out
 
 
-def _lbs_at(model: RigModel, poser: _Poser) -> np.ndarray:
-    """The LBS model's world vertices at the pose Blender holds (its channels as `matrix_basis`)."""
-    basis = np.stack([_m4(poser.pb[b].matrix_basis) for b in model.bones])
-    values = {k: float(kb.value) for k, (kb, _, _) in poser.keys.items() if k in set(model.shape_keys)}
-    return np.concatenate(evaluate(model, basis, values))
-
-
 def _held_out(errs: np.ndarray, face: float) -> HeldOutError:
     mx, mean = float(errs.max(initial=0.0)), float(errs.mean()) if errs.size else 0.0
     return HeldOutError(poses=len(errs), max_m=mx, mean_m=mean, max_face=mx / face, mean_face=mean / face)
@@ -163,7 +156,7 @@ def fit_and_check(folder, reg: Registration, support: dict[str, np.ndarray] | No
             poser.set(d)
             truth.append(evaluated_positions(meshes))
             if lbs is not None:
-                lbs_pred.append(_lbs_at(lbs, poser))
+                lbs_pred.append(model_at(lbs, poser.pb, {k: kb.value for k, (kb, _, _) in poser.keys.items()}))
         if lbs is not None and lbs_enough is not None:
             face_rows = np.flatnonzero(np.stack([np.linalg.norm(t - v0, axis=1) for t in truth]).max(0)
                                        > MOVE_TOL * face)

@@ -322,6 +322,13 @@ def random_poses(reg: Registration, n: int, seed: int = CHECK_SEED) -> list[tupl
     return out
 
 
+def model_at(model: RigModel, pose_bones, key_values: dict[str, float]) -> np.ndarray:
+    """(V, 3) world vertices of `model` at the bones' `matrix_basis` and the "MESH/KEY" values it models."""
+    basis = np.stack([_m4(pose_bones[b].matrix_basis) for b in model.bones])
+    keys = set(model.shape_keys)
+    return np.concatenate(evaluate(model, basis, {k: float(v) for k, v in key_values.items() if k in keys}))
+
+
 def check(model: RigModel, arm, meshes: list[str], reg: Registration, n_poses: int = CHECK_POSES,
           seed: int = CHECK_SEED) -> float:
     """Max |Blender - model| (metres) over the neutral pose and n random poses; restores the neutral pose."""
@@ -344,9 +351,7 @@ def check(model: RigModel, arm, meshes: list[str], reg: Registration, n_poses: i
                 if k in keyblocks:
                     keyblocks[k].value = v
             got = evaluated_positions(meshes)
-            basis = np.stack([_m4(pbones[b].matrix_basis) for b in model.bones])
-            values = {k: float(kb.value) for k, kb in keyblocks.items() if k in set(model.shape_keys)}
-            want = np.concatenate(evaluate(model, basis, values))
+            want = model_at(model, pbones, {k: kb.value for k, kb in keyblocks.items()})
             if got.shape != want.shape:
                 return math.inf
             worst = max(worst, float(np.linalg.norm(got - want, axis=1).max(initial=0.0)))
@@ -378,19 +383,13 @@ def export_and_check(folder: str | Path, reg: Registration) -> RigModelCheck:
 
 def grouped(reasons: list[str]) -> list[str]:
     """Reasons of the form "mesh 'NAME': what" that several meshes share, said once, naming up to 3 meshes."""
-    order, meshes = [], {}
+    meshes: dict[str, list[str]] = {}  # what -> the meshes it was said of, in the order first said
     for r in reasons:
         m = re.fullmatch(r"mesh ('[^']*'|\"[^\"]*\"): (.*)", r)
-        key = m.group(2) if m else r
-        if key not in meshes:
-            order.append(key)
-            meshes[key] = []
-        if m:
-            meshes[key].append(m.group(1))
+        meshes.setdefault(m.group(2) if m else r, []).extend([m.group(1)] if m else [])
     out = []
-    for key in order:
-        names = meshes[key]
+    for key, names in meshes.items():
         more = f" and {len(names) - 3} more" if len(names) > 3 else ""
-        out.append(key if not names else f"mesh {names[0]}: {key}" if len(names) == 1 else
-                   f"meshes {', '.join(names[:3])}{more}: {key}")
+        out.append(f"mesh {names[0]}: {key}" if len(names) == 1 else
+                   f"meshes {', '.join(names[:3])}{more}: {key}" if names else key)
     return out

@@ -3,11 +3,9 @@ a 2D stabilisation of the head, render-in-the-loop refinement.
 
     Method(RegContext.load(reg_dir), passes=8).fit(target, space, render, budget, init=u0)
 
-Needs the registration's rig model (`rig_model.npz` with registration.json `rig_model.exact` true or
-`rig_model.kind` "lbs", or `channel_model.npz` with `rig_model.kind` "linear" / "quadratic"), found through the registration
-context (methods.base.RegContext; pipeline.build_method passes it). Without a context, or for a rig with
-neither, the method refuses with ValueError (use "approximator").
-Options: methods/flow_options.py (FlowOptions; pixel lengths are of a 256-pixel frame, scaled to the registration's).
+Needs the rig model that the registration context (methods.base.RegContext; pipeline.build_method passes it)
+names: flow_setup.setup_for, else ValueError (use "approximator"). Options: methods/flow_options.py
+(FlowOptions; pixel lengths are of a 256-pixel frame, scaled to the registration's).
 
 State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
 (p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
@@ -67,8 +65,7 @@ other: the rig model moves the vertices by their deltas. Setup per (reg_dir, cam
 (rig model, face, rigid and static vertices). At a resolution other than 256 pixels the pixel options, the DIS preset's
 finest scale and the ECC alignment's blur and pyramid are scaled to mean what they mean at 256 (flow_options).
 
-Why it is built this way, with the measurements behind each choice and what was tried and removed:
-docs/fitting.md ("flow").
+Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
 
 from __future__ import annotations
