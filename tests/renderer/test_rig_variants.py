@@ -103,16 +103,20 @@ def test_a_missing_texture_in_a_material_that_meshes_share_is_dropped_once(tmp_p
     assert any("image texture(s) not found" in w for w in reg["warnings"]), reg["warnings"]
 
 
-@pytest.mark.parametrize("rig", ["sample", "rocketbox_f01"])  # object scale 1, and 0.01 (an FBX in cm)
-def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(rig, sample_rig_blend, tmp_path):
+@pytest.mark.parametrize("rig", ["sample", "rocketbox_f01", "rigify"])  # object scale 1; 0.01 (an FBX in cm);
+# a control rig (Stretch To rest lengths, Limit Distance in the rig's space: its units:0.01 collapsed to a line)
+def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(rig, request, tmp_path):
     """Blender's apply-scale scales the bones but not the pose: a neutral with bone locations (an FBX import
-    leaves some) came out of `units:100` 16 mm away from its base (rocketbox_f01), a different neutral."""
+    leaves some) came out of `units:100` 16 mm away from its base (rocketbox_f01), a different neutral; nor
+    a constraint's lengths (a Rigify rig)."""
     out = tmp_path / "result.json"
     variants = ["units:100", "units:0.01", "applied:0.1", "parent_empty", "rotated"]
-    path = sample_rig_blend if rig == "sample" else RIG_FILES[rig]
+    path = {"sample": lambda: request.getfixturevalue("sample_rig_blend"),
+            "rigify": lambda: request.getfixturevalue("rigify_blend")}.get(rig, lambda: RIG_FILES[rig])()
     run_python([Path(__file__).with_name("variant_neutral_script.py"), path, tmp_path, out, *variants], timeout=300)
     result = json.loads(out.read_text())
-    assert result["offset"] > 1e-3, result  # the posed locations do move the mesh
+    if rig != "rigify":  # its weighted bones follow constraints: a location on them moves nothing
+        assert result["offset"] > 1e-3, result  # the posed locations do move the mesh
     for v in variants:
         assert result[v] < 1e-5, (v, result)
 

@@ -44,9 +44,10 @@ def _objects(arm, meshes):
     return [arm, *(bpy.data.objects[m] for m in meshes if bpy.data.objects[m].parent is None)]
 
 
-def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
+def _transform_data(arm, meshes, m: mathutils.Matrix, world: float = 1.0) -> None:
     """Apply `m` (about the world origin) to the armature and its meshes' DATA; world placement unchanged
-    afterwards only when the caller puts the inverse back as an object transform."""
+    afterwards only when the caller puts the inverse back as an object transform (else `world`: the factor
+    the world's lengths end up scaled by)."""
     for o in _objects(arm, meshes):
         o.matrix_world = m @ o.matrix_world
     bpy.context.view_layer.update()
@@ -58,6 +59,42 @@ def _transform_data(arm, meshes, m: mathutils.Matrix) -> None:
     bpy.ops.object.transform_apply(location=False, rotation=True, scale=True)
     for pb in arm.pose.bones:  # Blender scales the bones but not the pose, whose locations are in bone units
         pb.location = pb.location * s
+    _scale_constraint_lengths(arm, s, world)
+
+
+# a constraint's lengths, by type: what Blender's apply-scale leaves in the old units (a control rig's
+# Stretch To rest lengths: its neutral collapsed to a line at units:0.01); (attribute, space attribute)
+_LENGTHS = {"LIMIT_DISTANCE": [("distance", "owner_space")], "FLOOR": [("offset", "owner_space")],
+            "SHRINKWRAP": [("distance", "owner_space")],
+            "LIMIT_LOCATION": [(f"{m}_{a}", "owner_space") for m in ("min", "max") for a in "xyz"]}  # and
+# STRETCH_TO's rest_length: in the armature's units (Blender divides the world distance by the owner's scale)
+
+
+def _in_armature_units(con, space_attr: str, arm) -> bool:
+    space = getattr(con, space_attr, "WORLD")
+    if space == "CUSTOM":
+        return getattr(con, "space_object", None) == arm
+    return space != "WORLD"
+
+
+def _scale_constraint_lengths(arm, s: float, world: float) -> None:
+    """Multiply by `s` (what the apply baked into the bones) the lengths of the armature's bone constraints
+    that are measured in its own units, and by `world` those measured in world space. A Transform or Action
+    constraint that maps locations is refused: its ranges and actions are not rescaled."""
+    if abs(s - 1.0) < 1e-12 and abs(world - 1.0) < 1e-12:
+        return
+    for pb in arm.pose.bones:
+        for con in pb.constraints:
+            if con.type == "STRETCH_TO" and con.rest_length > 0:
+                con.rest_length *= s
+                continue
+            for attr, space_attr in _LENGTHS.get(con.type, []):
+                f = s if _in_armature_units(con, space_attr, arm) else world
+                setattr(con, attr, getattr(con, attr) * f)
+            if (con.type == "TRANSFORM" and "LOCATION" in (con.map_from, con.map_to)) or \
+                    (con.type == "ACTION" and con.transform_channel.startswith("LOCATION")):
+                raise SystemExit(f"{pb.name}: a {con.type.lower()} constraint maps locations; this variant "
+                                 "cannot rescale it")
 
 
 def _units(arm, meshes, s: float) -> None:
@@ -182,7 +219,7 @@ def make_variant(rig: Path, variant: str, out: Path) -> None:
         if bpy.context.object and bpy.context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         {"units": lambda: _units(arm, meshes, float(arg)),
-         "applied": lambda: _transform_data(arm, meshes, mathutils.Matrix.Scale(float(arg), 4)),
+         "applied": lambda: _transform_data(arm, meshes, mathutils.Matrix.Scale(float(arg), 4), float(arg)),
          "rotated": lambda: _rotated(arm, meshes), "parent_empty": lambda: _parent_empty(arm, meshes),
          "posed": lambda: _posed(arm, meshes), "jaw_children": lambda: _jaw_children(arm, meshes),
          "no_head_name": lambda: _no_head_name(arm, meshes), "no_textures": lambda: _no_textures(arm, meshes),
