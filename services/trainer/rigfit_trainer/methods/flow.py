@@ -16,10 +16,8 @@ channel, a colour grade of the whole frame, fitted on pixel pairs that their den
 where it explains the pairs much better than no grade), and every view is clipped where the grade clipped it.
 Each pass:
 
-1. flow: the view and the target go to gray, lightly blurred (`blur` sigma), normalised over the whole
-   frame (mean / std: invariant to a global gain and offset, the colour damage of a deepfake); OpenCV DIS
-   dense flow from the view to the target and back; a vertex whose forward-backward error exceeds `fb_tol`
-   px (+ 5% of its motion) is dropped.
+1. flow: view and target in gray, blurred (`blur` sigma), normalised over the frame (mean / std); OpenCV DIS
+   dense flow both ways; a vertex whose forward-backward error exceeds `fb_tol` px (+ 5% of its motion) is dropped.
 2. correspondences at VISIBLE vertices (a point z-buffer of all vertices, `vis_cell` px cells, 3x3
    neighbourhood, `vis_depth` face heights of depth tolerance): the FACE vertices (those any free axis moves
    by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
@@ -31,18 +29,15 @@ Each pass:
    the solve points' flow agrees on (`frame_agree`): that is the frame's (Method._frame), and S takes it.
 4. solve: Levenberg-Marquardt on the free parameters (clipped to [0, 1]) of
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
-   on the rig model LINEARISED at the current u (its pixels there exact, a batched finite-difference
-   Jacobian, in a fit that starts away from neutral (a video's warm start), reused across passes and frames
-   while u stays within `jac_reuse` of where it was measured: methods/flow_jacobian.py; `lm_iters` IRLS
-   iterations on it); the next render measures what the linearisation missed.
-5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back (a
-   backtrack); `passes` solves at most, or until the budget ends, or until a solve moves nothing by more than
-   `min_step`, or (`min_gain` > 0, off by default) until an accepted pass lowers the pixel loss by less than
-   that fraction ("converged"); `warm_min_gain` is the min_gain of a fit that starts away from neutral (a
-   video's warm start, the start encoder's prediction).
+   with the rig model's own pixels at each iterate and one batched finite-difference Jacobian, measured at
+   the pass's u (a warm start reuses it while u stays within `jac_reuse`: methods/flow_jacobian.py); at most
+   `lm_iters` IRLS iterations. The next render measures what the rig model and the flow missed.
+5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back; at
+   most `passes` solves, until the budget ends, a solve moves nothing by more than `min_step`, or an accepted
+   pass lowers the pixel loss by less than `min_gain` (0) / `warm_min_gain` (a warm start) ("converged").
 
-`self.similarity` holds the S of the best fit (the image's 2D motion: not exported). With a head row in the space
-(params.HeadRow: the job option head_motion, on by default) the head bone's rotation and location are parameters
+`self.similarity` holds the S of the best fit (not exported). With a head row in the space (params.HeadRow: the
+job option head_motion, on by default) the head bone's rotation and location are parameters
 like the others, and the rigid vertices (no facial control moves them, the head does) join the face vertices in the
 solve, where their flow constrains the head; face, rigid vertices and face height are found from the facial controls
 alone. S then stands for what the head cannot explain, the deepfake's camera or crop moving the whole frame:
@@ -61,9 +56,7 @@ a candidate too: from neutral, a fit whose face change lowers the colour-blind l
 (imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit (a fit
 is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel model `keep_start`
 defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space (params.py) are parameters like any
-other: the rig model moves the vertices by their deltas. Setup per (reg_dir, camera, controls) is cached in the process
-(rig model, face, rigid and static vertices). At a resolution other than 256 pixels the pixel options, the DIS preset's
-finest scale and the ECC alignment's blur and pyramid are scaled to mean what they mean at 256 (flow_options).
+other. Setup per (reg_dir, camera, controls) is cached in the process. Pixel options: of a 256-pixel frame.
 
 Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
@@ -174,9 +167,9 @@ class Method:
                hold_shift: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
-        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free), on the rig model linearised at u
-        (one batched Jacobian per pass: the render-in-the-loop corrects the rest). Returns (new u, new
-        similarity)."""
+        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free). The residuals and the costs that
+        accept a step come from the rig model itself at each iterate; its Jacobian is measured once at u (one
+        batch per pass) and kept for the pass. Returns (new u, new similarity)."""
         o = self.options
         free = s.space.free
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
@@ -190,15 +183,22 @@ class Method:
         if sim_on and hold_shift:  # the frame's measured shift: held where it is (scale and rotation stay free)
             lam_sim[:2], sim_ref[:2] = 1e12, sim[:2]
         reg = np.concatenate([np.full(d, lam), lam_sim])
-        # the rig-model pixels q (before the similarity) and their Jacobian (n, 2, D), reused while u moves
-        # less than `jac_reuse` (flow_jacobian)
+        # the rig-model pixels q at u (before the similarity), their Jacobian (n, 2, D) (flow_jacobian)
         keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
         idx, goal, mats = idx[keep], goal[keep], mats[keep]
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
+        verts, exact = s.solve_rows(o.face_tol)[idx], {x.tobytes(): q}
 
-        def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4)], linearised
-            rel = q + jq @ (xv - x) - c
+        def rig_pixels(xv):  # (n, 2) the rig model's own pixels at xv (not linearised), each point evaluated once
+            if (key := xv.tobytes()) not in exact:
+                uv = u.copy()
+                uv[free] = xv
+                exact[key] = s.pixels(uv[None], verts)[0].astype(np.float64)
+            return exact[key]
+
+        def model(xv, sv, want_jac=True):  # (n, 2) view pixels [and their Jacobian (n, 2, D + 4), jq frozen]
+            rel = rig_pixels(xv) - c
             a_, b_ = 1.0 + sv[2], sv[3]
             px = c + sv[:2] + np.stack([a_ * rel[:, 0] - b_ * rel[:, 1], b_ * rel[:, 0] + a_ * rel[:, 1]], 1)
             if not want_jac:

@@ -25,7 +25,7 @@ class FlowOptions(MethodOptions):
     """Flow's tuning (module docstring)."""
 
     passes: WholeInt = Field(8, ge=1)  # flow + solve + render rounds at most
-    lm_iters: WholeInt = Field(30, ge=1)  # Levenberg-Marquardt iterations per solve on the linearised model (no renders)
+    lm_iters: WholeInt = Field(30, ge=1)  # Levenberg-Marquardt iterations per solve on the rig model (no renders)
     huber: float = Field(1.0, gt=0)  # px: robust loss threshold on the 2D reprojection residual
     prior: float = Field(3e-2, ge=0)  # px^2 per unit u^2: pull of each free parameter toward the start point
     blur: float = Field(1.5, ge=0)  # Gaussian sigma (px) before flow; 0: none
@@ -34,7 +34,7 @@ class FlowOptions(MethodOptions):
     vis_cell: float = Field(3, gt=0)  # px: z-buffer cell size for vertex visibility
     vis_depth: float = Field(0.02, gt=0)  # face heights: depth tolerance behind the frontmost vertex of a cell block
     face_tol: float = Field(1e-4, ge=0)  # face heights: a vertex that a free axis moves by more is a face vertex
-    min_gain: float = Field(0.0, ge=0)  # an accepted pass lowering the pixel loss by less than this fraction ends the fit
+    min_gain: float = Field(0.0, ge=0)  # an accepted pass lowering the pixel loss by less (a fraction) ends the fit
     warm_min_gain: float = Field(0.02, ge=0)  # the same for a fit that starts away from neutral
     min_step: float = Field(1e-3, ge=0)  # a solve moving no parameter by more than this ends the fit ("converged")
     fd_step: float = Field(1e-4, gt=0)  # finite-difference step in u
