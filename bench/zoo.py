@@ -46,7 +46,7 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
              "rigify": None}  # generated (base_file): tests/fixtures/make_rigify_rig.py under WORK/rigs
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
             "jaw_children", "no_head_name", "no_textures", "preserve_volume", "subdivision",
-            "bone_parented", "fbx", "gltf")
+            "bone_parented", "eye_shell", "fbx", "gltf")
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
 GENERATED = {"rigify": [REPO / "tests/fixtures/make_rigify_rig.py", "--face"]}  # rigs made from Blender's metarigs
 NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the
@@ -84,12 +84,12 @@ def variant_file(rig: str, variant: str, work: Path) -> Path:
     return out
 
 
-RIGID_PARTS = {"sample"}  # rigs with a mesh weighted wholly to one bone (its eyeballs): bone_parented applies
+RIGID_PARTS = {"sample"}  # rigs with a mesh weighted wholly to one bone (its eyeballs): bone_parented, eye_shell
 
 
 def applies(rig: str, variant: str) -> bool:
     return not ((variant == "no_textures" and rig not in TEXTURED) or (variant == "jaw_children" and rig in NO_JAW)
-                or (variant == "bone_parented" and rig not in RIGID_PARTS))
+                or (variant in ("bone_parented", "eye_shell") and rig not in RIGID_PARTS))
 
 
 def default_method(reg_dir: Path) -> str:

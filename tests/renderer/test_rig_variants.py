@@ -223,3 +223,18 @@ def test_meshes_deformed_through_an_armature_parent_register_as_skinned(base, sa
     assert [c["name"] for c in reg["facial_controls"]] == [c["name"] for c in base["facial_controls"]]
     assert reg["rig_model"]["exact"] and "Skin" in reg["skinned_meshes"], reg["rig_model"]
     assert any("through their armature parent" in w for w in reg["warnings"]), reg["warnings"]
+
+
+def test_see_through_shells_are_not_drawn_opaque_under_the_skin_pattern(registered, variant):
+    """Workbench draws vertex colours opaque whatever the material's alpha: a cornea over each eyeball (alpha
+    0.2, black) turned the untextured sample rig's eyes black (sumerian_alien's shells did it to its eyes)."""
+    import numpy as np
+    from PIL import Image
+
+    reg, folder = variant("eye_shell", folder=True)
+    assert any(m.endswith("_cornea") for m in reg["skinned_meshes"]), reg["skinned_meshes"]  # still registered
+    assert reg["render"]["skin_pattern"] is not None and len(reg["facial_controls"]) > 0
+    got = np.asarray(Image.open(folder / "neutral.png").convert("RGB"), np.int16)
+    want = np.asarray(Image.open(registered("sample") / "neutral.png").convert("RGB"), np.int16)
+    diff = np.abs(got - want)
+    assert diff.mean() < 0.05 and (diff.max(axis=2) > 16).mean() == 0, (diff.mean(), diff.max())

@@ -101,6 +101,8 @@ def render_vertex_maps(scene: bpy.types.Scene, meshes: list[tuple[str, int]], ma
             for ch, (_, values) in enumerate(group):
                 rgba[:, ch] = np.clip(values[lo:lo + n], 0.0, 1.0)
             data = bpy.data.objects[mesh].data
+            if ATTR not in data.color_attributes:  # a skinned mesh that does not render (_prepare)
+                continue
             data.color_attributes[ATTR].data.foreach_set("color", rgba.ravel())
             data.update()
         img = render_raw16(scene)  # (H, W, 3) uint16

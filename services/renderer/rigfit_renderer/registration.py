@@ -220,7 +220,8 @@ def find_shape_keys(meshes: list[str], warnings: list[str] | None = None) -> lis
 
 def prepare_surfaces(rig: Loaded, head: Head) -> RenderSettings:
     """Textures and skin: missing images leave their materials (one warning naming them), Workbench settings
-    from the materials, helper meshes hidden; a rig without image textures gets the baked skin pattern."""
+    from the materials, helper meshes hidden; a rig without image textures gets the baked skin pattern (its
+    mostly transparent meshes hidden: textures.transparent_meshes)."""
     if missing := textures.drop_missing_images(rig.meshes):
         rig.warnings.append(textures.missing_warning(missing))
     settings = textures.render_settings(rig.meshes)
@@ -229,6 +230,9 @@ def prepare_surfaces(rig: Loaded, head: Head) -> RenderSettings:
             o.hide_render = True
     if settings.color_type == "MATERIAL":  # no image texture: a baked skin pattern flow can follow
         shown = [o.name for o in bpy.data.objects if o.type == "MESH" and not o.hide_render]
+        for name in textures.transparent_meshes(shown):  # drawn opaque under vertex colours: not drawn
+            bpy.data.objects[name].hide_render = True
+            shown.remove(name)
         settings.skin_pattern = SkinPattern(**skin_pattern.apply(shown, head.height))
         settings.color_type = "VERTEX"
     return settings

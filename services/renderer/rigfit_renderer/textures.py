@@ -4,7 +4,9 @@ A texture whose file is missing (an FBX naming `D:/temp/.../f001_body.tga`, a zi
 renders flat magenta in Workbench: worse than no texture, since flow would follow nothing and every frame
 would look unlike the deepfake of a textured face. Missing images are taken out of their materials (the
 material's own colour shows instead) and named in a warning by file name only (never a path); a rig left
-without any image texture is untextured and gets the baked skin pattern (skin_pattern.py).
+without any image texture is untextured and gets the baked skin pattern (skin_pattern.py). Workbench draws
+vertex colours opaque whatever the material's alpha, so under the pattern a mostly transparent mesh (a cornea
+or an eye shell, alpha below TRANSPARENT) would hide what is behind it: such meshes are not drawn there.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ from pathlib import Path, PureWindowsPath
 import bpy
 
 from rigfit_proto.registration import RenderSettings
+
+TRANSPARENT = 0.5  # a material whose alpha is below this is mostly see-through (sumerian_alien's eyes: 0.215)
 
 
 def _image_ok(img: bpy.types.Image) -> bool:
@@ -72,3 +76,22 @@ def missing_warning(names: list[str]) -> str:
     shown = ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
     return (f"{len(names)} image texture(s) not found, rendered without them: {shown} (put them beside the rig "
             "file, or upload a zip with the textures)")
+
+
+def _alpha(mat: bpy.types.Material | None) -> float:
+    """A material's opacity as its settings say: the viewport alpha, and a Principled BSDF's own Alpha where
+    no texture drives it (an FBX import sets only that one); no material: opaque."""
+    if mat is None:
+        return 1.0
+    alpha = float(mat.diffuse_color[3])
+    for n in (mat.node_tree.nodes if mat.node_tree else []):
+        if n.type == "BSDF_PRINCIPLED" and not n.inputs["Alpha"].is_linked:
+            alpha = min(alpha, float(n.inputs["Alpha"].default_value))
+    return alpha
+
+
+def transparent_meshes(names: list[str]) -> list[str]:
+    """The meshes whose every material is mostly transparent (alpha < TRANSPARENT), unless that is all of them."""
+    see_through = [m for m in names if (slots := bpy.data.objects[m].material_slots)
+                   and all(_alpha(s.material) < TRANSPARENT for s in slots)]
+    return see_through if len(see_through) < len(names) else []

@@ -16,6 +16,7 @@ about size) and changes one thing a rig from another pipeline may do differently
 | `no_head_name` | every bone whose name says "head" renamed: the head must be found by structure |
 | `no_textures` | every image texture points at a file that is not there |
 | `bone_parented` | each mesh weighted wholly to one bone (eyeballs) parented to that bone instead of skinned |
+| `eye_shell` | over each mesh weighted wholly to one eye bone (eyeballs), a see-through black shell 6% larger (a cornea) |
 | `subdivision` | a Subdivision Surface modifier after each mesh's Armature modifier (more vertices evaluated) |
 | `preserve_volume` | the Armature modifiers skin with dual quaternions (Blender's "Preserve Volume"): not LBS |
 | `fbx`, `gltf` | an export through Blender's FBX / glTF exporter (OUT's suffix) |
@@ -37,7 +38,7 @@ from .importer import import_rig
 from .rigdata import bone_tree, mesh_weights
 
 VARIANTS = ("units", "applied", "rotated", "parent_empty", "posed", "jaw_children", "no_head_name", "no_textures",
-            "preserve_volume", "subdivision", "bone_parented", "fbx", "gltf")
+            "preserve_volume", "subdivision", "bone_parented", "eye_shell", "fbx", "gltf")
 
 
 def _objects(arm, meshes):
@@ -209,6 +210,37 @@ def _bone_parented(arm, meshes) -> None:
         raise SystemExit("no mesh is weighted to one bone alone")
 
 
+def _eye_shell(arm, meshes) -> None:
+    mat = bpy.data.materials.new("rigfit_variant_cornea")
+    mat.diffuse_color = (0.0, 0.0, 0.0, 0.2)
+    mat.use_nodes = True
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Base Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    bsdf.inputs["Alpha"].default_value = 0.2
+    done = 0
+    for mw in mesh_weights(arm, meshes):
+        whole = [b for i, b in enumerate(mw.bones) if np.all(mw.weights[:, i] > 1 - 1e-6)]
+        obj = bpy.data.objects[mw.mesh]
+        if not whole or "eye" not in whole[0].lower() or obj.data.shape_keys is not None:
+            continue
+        shell = obj.copy()  # the same weights and modifiers: it moves with the eyeball
+        shell.data = obj.data.copy()
+        shell.name = f"{obj.name}_cornea"
+        for c in obj.users_collection:
+            c.objects.link(shell)
+        co = np.zeros(len(shell.data.vertices) * 3)
+        shell.data.vertices.foreach_get("co", co)
+        co = co.reshape(-1, 3)
+        centre = co.mean(axis=0)
+        shell.data.vertices.foreach_set("co", (centre + 1.06 * (co - centre)).ravel())
+        shell.data.materials.clear()
+        shell.data.materials.append(mat)
+        shell.data.update()
+        done += 1
+    if not done:
+        raise SystemExit("no mesh is weighted to one eye bone alone")
+
+
 def make_variant(rig: Path, variant: str, out: Path) -> None:
     name, _, arg = variant.partition(":")
     if name not in VARIANTS:
@@ -224,7 +256,7 @@ def make_variant(rig: Path, variant: str, out: Path) -> None:
          "posed": lambda: _posed(arm, meshes), "jaw_children": lambda: _jaw_children(arm, meshes),
          "no_head_name": lambda: _no_head_name(arm, meshes), "no_textures": lambda: _no_textures(arm, meshes),
          "preserve_volume": lambda: _preserve_volume(meshes), "subdivision": lambda: _subdivision(meshes),
-         "bone_parented": lambda: _bone_parented(arm, meshes),
+         "bone_parented": lambda: _bone_parented(arm, meshes), "eye_shell": lambda: _eye_shell(arm, meshes),
          "fbx": lambda: None, "gltf": lambda: None}[name]()
         bpy.context.view_layer.update()
         out.parent.mkdir(parents=True, exist_ok=True)
