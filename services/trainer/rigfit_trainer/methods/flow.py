@@ -80,6 +80,7 @@ from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
 
 CHANNEL_KEEP_START = 0.15  # keep_start's default on a control rig's channel model
+LM_FTOL = 0.01  # a Levenberg-Marquardt step lowering the cost by less than this fraction is its last
 
 
 class Method:
@@ -232,10 +233,11 @@ class Method:
                     xn, sn = np.clip(x + step[:d], 0.0, 1.0), sv + step[d:]
                     cn = terms(xn, sn, False)[0]
                     if cn < cur:
+                        gain = (cur - cn) / max(cur, 1e-12)
                         x, sv, cur, mu, improved = xn, sn, cn, max(mu / 3, 1e-7), True
                         break
                     mu *= 4
-                if not improved or np.abs(step).max() < 1e-6:
+                if not improved or np.abs(step).max() < 1e-6 or gain < LM_FTOL:
                     break
             count("lm_iters", it + 1)
             out = u.copy()
