@@ -3,18 +3,16 @@ a 2D stabilisation of the head, render-in-the-loop refinement.
 
     Method(RegContext.load(reg_dir), passes=8).fit(target, space, render, budget, init=u0)
 
-Needs the rig model that the registration context (methods.base.RegContext; pipeline.build_method passes it)
-names: flow_setup.setup_for, else ValueError (use "approximator"). Options: methods/flow_options.py
-(FlowOptions; pixel lengths are of a 256-pixel frame, scaled to the registration's).
+Needs the rig model the registration context names (methods.base.RegContext; flow_setup.setup_for, else
+ValueError: use "approximator"). Options: methods/flow_options.py (pixel lengths of a 256-pixel frame).
 
-State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image
-(p -> c + t + [[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the
-target: the deepfake's head motion and the few pixels of shift of a damaged frame. The "view" is the render
-at u moved by S; every pixel loss compares the view with the target (so the result is never worse than init).
-The target is first put into the colours of the start's render (imaging.match_colour: a gain and an offset per
-channel, a colour grade of the whole frame, fitted on pixel pairs that their dense flow aligns, and applied only
-where it explains the pairs much better than no grade), and every view is clipped where the grade clipped it.
-Each pass:
+State per fit: u (from init, default neutral) and a 2D similarity S = (tx, ty, a, b) of the whole image (p -> c + t +
+[[1+a, -b], [b, 1+a]] (p - c), c the neutral face's pixel centroid) that stabilises the target: the deepfake's head
+motion and the few pixels of shift of a damaged frame. The "view" is the render at u moved by S; every pixel loss
+compares the view with the target (so the result is never worse than init). The target is first put into the colours
+of the start's render (imaging.match_colour: a gain and an offset per channel, a colour grade of the whole frame,
+fitted on pixel pairs that their dense flow aligns, and applied only where it explains the pairs much better than no
+grade), and every view is clipped where the grade clipped it. Each pass:
 
 1. flow: view and target in gray, blurred (`blur` sigma), normalised over the frame (mean / std); OpenCV DIS
    dense flow both ways; a vertex whose forward-backward error exceeds `fb_tol` px (+ 5% of its motion) is dropped.
@@ -31,32 +29,31 @@ Each pass:
        mean_i huber(|S(P_i(u)) - goal_i|_M, `huber` px) + `prior`/2 * sum (u - init)^2
    with the rig model's own pixels at each iterate and one batched finite-difference Jacobian, measured at
    the pass's u (a warm start reuses it while u stays within `jac_reuse`: methods/flow_jacobian.py); at most
-   `lm_iters` IRLS iterations. The next render measures what the rig model and the flow missed.
+   `lm_iters` IRLS iterations, one in a descent's first pass (the largest motion, which DIS underestimates).
 5. render the new (u, S), keep the best by pixel loss; a worse candidate is followed by one halfway back; at
    most `passes` solves, until the budget ends, a solve moves nothing by more than `min_step`, or an accepted
    pass lowers the pixel loss by less than `min_gain` (0) / `warm_min_gain` (a warm start) ("converged").
 
-`self.similarity` holds the S of the best fit (not exported). With a head row in the space (params.HeadRow: the
-job option head_motion, on by default) the head bone's rotation and location are parameters
-like the others, and the rigid vertices (no facial control moves them, the head does) join the face vertices in the
-solve, where their flow constrains the head; face, rigid vertices and face height are found from the facial controls
-alone. S then stands for what the head cannot explain, the deepfake's camera or crop moving the whole frame:
-measured from the STATIC vertices (neither the face nor the head moves them: shoulders, collar) when at least 20 are
-visible (a shift alone where they agree on one and a scale or rotation lowers their robust cost by less than half:
-flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the no-head
-joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve points' flow
-agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's (Method._frame): S
-starts there and its prior pulls toward it; when the first flow of a cold start measured it, its shift is held (a
-bust's head and the frame's shift explain its flow alike, and the data cannot split them; its scale and rotation
-stay free). When the first flow follows less than `prealign` of the visible solve points (a motion too large for it,
-such as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC,
-translation and rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start
-under the fit's S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is
-a candidate too: from neutral, a fit whose face change lowers the colour-blind loss of that start
-(imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and the start is the fit (a fit
-is never worse than its start; `self.start_gain` holds the fraction). On a control rig's channel model `keep_start`
-defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows of the space (params.py) are parameters like any
-other. Setup per (reg_dir, camera, controls) is cached in the process. Pixel options: of a 256-pixel frame.
+`self.similarity` holds the S of the best fit (not exported). With a head row (params.HeadRow: job option head_motion,
+on by default) the head bone's rotation and location are parameters like the others, and the rigid vertices join the
+face vertices in the solve, where their flow constrains the head (face, rigid vertices and face height are found from
+the facial controls alone). S then stands for what the head cannot explain, the deepfake's camera or crop moving the
+whole frame: measured from the STATIC vertices (neither the face nor the head moves them: shoulders, collar) when at
+least 20 are visible (a shift alone where they agree on one and a scale or rotation lowers their robust cost by less
+than half: flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
+no-head joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve points'
+flow agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's (Method._frame):
+S starts there and its prior pulls toward it; when the first flow of a cold start measured it, its shift is held (a
+bust's head and the frame's shift explain its flow alike, and the data cannot split them; its scale and rotation stay
+free). When the first flow follows less than `prealign` of the visible solve points (a motion too large for it, such
+as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC, translation
+and rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the fit's
+S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is a candidate too:
+from neutral, a fit whose face change lowers the colour-blind loss of that start (imaging.affine_loss) by less than
+the fraction `keep_start` explained only noise, and the start is the fit (a fit is never worse than its start;
+`self.start_gain` holds the fraction). On a control rig's channel model `keep_start` defaults to CHANNEL_KEEP_START
+(0.15) instead of 0. Shape-key rows of the space (params.py) are parameters like any other. Setup per (reg_dir,
+camera, controls) is cached in the process. Pixel options: of a 256-pixel frame.
 
 Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
@@ -165,12 +162,12 @@ class Method:
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
-               hold_shift: bool = False) -> tuple[np.ndarray, np.ndarray]:
+               hold_shift: bool = False, iters: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
         (`hold_shift`: its shift held at `sim`'s, its scale and rotation free). The residuals and the costs that
         accept a step come from the rig model itself at each iterate; its Jacobian is measured once at u (one
-        batch per pass) and kept for the pass. Returns (new u, new similarity)."""
+        batch per pass) and kept for the pass; `iters` (`lm_iters`) at most. Returns (new u, new similarity)."""
         o = self.options
         free = s.space.free
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
@@ -225,7 +222,7 @@ class Method:
             sv = sim.astype(np.float64).copy()
             cur = terms(x, sv, False)[0]
             mu = 1e-4
-            for it in range(int(o.lm_iters)):
+            for it in range(int(o.lm_iters if iters is None else iters)):
                 _, hess, grad = terms(x, sv, True)
                 improved = False
                 for _ in range(6):
@@ -375,7 +372,7 @@ class Method:
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
-                                           sim0=frame, hold_shift=held)
+                                           sim0=frame, hold_shift=held, iters=1 if k == 0 else None)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
                             np.abs(new_sim[2:] - cur_sim[2:]).max())
