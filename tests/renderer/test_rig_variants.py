@@ -111,8 +111,8 @@ def test_size_variants_keep_a_neutral_pose_that_moves_bones_by_a_location(rig, r
     a constraint's lengths (a Rigify rig)."""
     out = tmp_path / "result.json"
     variants = ["units:100", "units:0.01", "applied:0.1", "parent_empty", "rotated"]
-    path = {"sample": lambda: request.getfixturevalue("sample_rig_blend"),
-            "rigify": lambda: request.getfixturevalue("rigify_blend")}.get(rig, lambda: RIG_FILES[rig])()
+    fixture = {"sample": "sample_rig_blend", "rigify": "rigify_blend"}.get(rig)
+    path = request.getfixturevalue(fixture) if fixture else RIG_FILES[rig]
     run_python([Path(__file__).with_name("variant_neutral_script.py"), path, tmp_path, out, *variants], timeout=300)
     result = json.loads(out.read_text())
     if rig != "rigify":  # its weighted bones follow constraints: a location on them moves nothing

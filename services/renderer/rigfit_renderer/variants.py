@@ -16,7 +16,7 @@ about size) and changes one thing a rig from another pipeline may do differently
 | `no_head_name` | every bone whose name says "head" renamed: the head must be found by structure |
 | `no_textures` | every image texture points at a file that is not there |
 | `bone_parented` | each mesh weighted wholly to one bone (eyeballs) parented to that bone instead of skinned |
-| `eye_shell` | over each mesh weighted wholly to one eye bone (eyeballs), a see-through black shell 6% larger (a cornea) |
+| `eye_shell` | over each mesh weighted wholly to one eye bone, a see-through black shell 6% larger (a cornea) |
 | `subdivision` | a Subdivision Surface modifier after each mesh's Armature modifier (more vertices evaluated) |
 | `preserve_volume` | the Armature modifiers skin with dual quaternions (Blender's "Preserve Volume"): not LBS |
 | `fbx`, `gltf` | an export through Blender's FBX / glTF exporter (OUT's suffix) |
@@ -63,19 +63,17 @@ def _transform_data(arm, meshes, m: mathutils.Matrix, world: float = 1.0) -> Non
     _scale_constraint_lengths(arm, s, world)
 
 
-# a constraint's lengths, by type: what Blender's apply-scale leaves in the old units (a control rig's
-# Stretch To rest lengths: its neutral collapsed to a line at units:0.01); (attribute, space attribute)
-_LENGTHS = {"LIMIT_DISTANCE": [("distance", "owner_space")], "FLOOR": [("offset", "owner_space")],
-            "SHRINKWRAP": [("distance", "owner_space")],
-            "LIMIT_LOCATION": [(f"{m}_{a}", "owner_space") for m in ("min", "max") for a in "xyz"]}  # and
-# STRETCH_TO's rest_length: in the armature's units (Blender divides the world distance by the owner's scale)
+# a constraint's lengths, by type, measured in its owner space: what Blender's apply-scale leaves in the old
+# units (a control rig's Stretch To rest lengths: its neutral collapsed to a line at units:0.01); and
+# STRETCH_TO's rest_length, in the armature's units (Blender divides the world distance by the owner's scale)
+_LENGTHS = {"LIMIT_DISTANCE": ["distance"], "FLOOR": ["offset"], "SHRINKWRAP": ["distance"],
+            "LIMIT_LOCATION": [f"{m}_{a}" for m in ("min", "max") for a in "xyz"]}
 
 
-def _in_armature_units(con, space_attr: str, arm) -> bool:
-    space = getattr(con, space_attr, "WORLD")
-    if space == "CUSTOM":
-        return getattr(con, "space_object", None) == arm
-    return space != "WORLD"
+def _in_armature_units(con, arm) -> bool:
+    if con.owner_space == "CUSTOM":
+        return con.space_object == arm
+    return con.owner_space != "WORLD"
 
 
 def _scale_constraint_lengths(arm, s: float, world: float) -> None:
@@ -89,9 +87,8 @@ def _scale_constraint_lengths(arm, s: float, world: float) -> None:
             if con.type == "STRETCH_TO" and con.rest_length > 0:
                 con.rest_length *= s
                 continue
-            for attr, space_attr in _LENGTHS.get(con.type, []):
-                f = s if _in_armature_units(con, space_attr, arm) else world
-                setattr(con, attr, getattr(con, attr) * f)
+            for attr in _LENGTHS.get(con.type, []):
+                setattr(con, attr, getattr(con, attr) * (s if _in_armature_units(con, arm) else world))
             if (con.type == "TRANSFORM" and "LOCATION" in (con.map_from, con.map_to)) or \
                     (con.type == "ACTION" and con.transform_channel.startswith("LOCATION")):
                 raise SystemExit(f"{pb.name}: a {con.type.lower()} constraint maps locations; this variant "
@@ -190,24 +187,30 @@ def _subdivision(meshes) -> None:
         md.levels = md.render_levels = 1
 
 
-def _bone_parented(arm, meshes) -> None:
-    done = 0
+def _rigid_parts(arm, meshes, what: str = "") -> list[tuple]:
+    """(mesh object, bone) of each mesh without shape keys weighted wholly to one bone (eyeballs) whose name
+    holds `what`; none: SystemExit."""
+    parts = []
     for mw in mesh_weights(arm, meshes):
         whole = [b for i, b in enumerate(mw.bones) if np.all(mw.weights[:, i] > 1 - 1e-6)]
         obj = bpy.data.objects[mw.mesh]
-        if not whole or obj.data.shape_keys is not None:
-            continue
+        if whole and what in whole[0].lower() and obj.data.shape_keys is None:
+            parts.append((obj, whole[0]))
+    if not parts:
+        raise SystemExit(f"no mesh is weighted to one {what + ' ' if what else ''}bone alone")
+    return parts
+
+
+def _bone_parented(arm, meshes) -> None:
+    for obj, bone in _rigid_parts(arm, meshes):
         bpy.context.view_layer.update()
         world = obj.matrix_world.copy()
         for md in [m for m in obj.modifiers if m.type == "ARMATURE"]:
             obj.modifiers.remove(md)
         obj.vertex_groups.clear()
-        obj.parent, obj.parent_type, obj.parent_bone = arm, "BONE", whole[0]
+        obj.parent, obj.parent_type, obj.parent_bone = arm, "BONE", bone
         bpy.context.view_layer.update()
         obj.matrix_world = world
-        done += 1
-    if not done:
-        raise SystemExit("no mesh is weighted to one bone alone")
 
 
 def _eye_shell(arm, meshes) -> None:
@@ -217,12 +220,7 @@ def _eye_shell(arm, meshes) -> None:
     bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
     bsdf.inputs["Base Color"].default_value = (0.0, 0.0, 0.0, 1.0)
     bsdf.inputs["Alpha"].default_value = 0.2
-    done = 0
-    for mw in mesh_weights(arm, meshes):
-        whole = [b for i, b in enumerate(mw.bones) if np.all(mw.weights[:, i] > 1 - 1e-6)]
-        obj = bpy.data.objects[mw.mesh]
-        if not whole or "eye" not in whole[0].lower() or obj.data.shape_keys is not None:
-            continue
+    for obj, _ in _rigid_parts(arm, meshes, "eye"):
         shell = obj.copy()  # the same weights and modifiers: it moves with the eyeball
         shell.data = obj.data.copy()
         shell.name = f"{obj.name}_cornea"
@@ -236,9 +234,6 @@ def _eye_shell(arm, meshes) -> None:
         shell.data.materials.clear()
         shell.data.materials.append(mat)
         shell.data.update()
-        done += 1
-    if not done:
-        raise SystemExit("no mesh is weighted to one eye bone alone")
 
 
 def make_variant(rig: Path, variant: str, out: Path) -> None:
