@@ -6,6 +6,8 @@
 (b) kaiju (a bust, dark skin on a black background, no static vertex): its neutral frame under three grades
     comes back neutral from the default fit. A gray image normalised as a whole keeps a per-channel grade as a
     change of shading between differently coloured regions, and the clipped darks as a change of shape.
+(c) the same under noise and JPEG, which lift the clipped black background off 0 (a grade is still found, in
+    the synthetic frame and on kaiju, whose frame drifted 0.088 px before).
 """
 
 from __future__ import annotations
@@ -69,3 +71,49 @@ def test_a_graded_neutral_frame_comes_back_neutral(registered):
             px = drift(method.fit(_grade(neutral, gain, offset), space, render, Budget(renders=60)).u)
             print(f"grade {gain} {offset}: drift {px.mean():.3f} px (max {px.max():.2f})")
             assert px.mean() < 0.02, (gain, offset, px.mean())
+
+
+def _jpeg(img: np.ndarray, rng: np.random.Generator, quality: int = 60) -> np.ndarray:
+    import cv2
+
+    noisy = np.clip(np.rint(img + rng.normal(0.0, 3.0, img.shape)), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", noisy[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[:, :, ::-1].copy()
+
+
+def test_a_grade_is_found_when_noise_and_jpeg_lift_its_clipped_black_off_zero():
+    """Half the frame is a black background the grade clips; noise and JPEG leave it at 1-5 levels, not 0,
+    so those pairs look unclipped and would hide the grade."""
+    rng = np.random.default_rng(1)
+    ref = np.zeros((128, 128, 3), np.uint8)
+    for i in range(2):
+        for j in range(4):
+            ref[8 + 30 * i:32 + 30 * i, 8 + 30 * j:32 + 30 * j] = rng.integers(30, 200, 3)
+    gain, offset = (0.975, 0.912, 1.016), (-12.5, -9.7, -10.1)
+    graded = _jpeg(_grade(ref, gain, offset), rng)
+    h, w = ref.shape[:2]
+    grid = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+    mapped, bounds = match_colour(graded, ref, grid, np.ones((h, w), bool))
+    assert mapped is not graded, "the grade was not found"
+    inner = np.zeros((h, w), bool)
+    for i in range(2):
+        for j in range(4):
+            inner[12 + 30 * i:28 + 30 * i, 12 + 30 * j:28 + 30 * j] = True
+    err = np.abs(mapped.astype(int) - ref)[inner]
+    assert np.median(err) <= 2, np.median(err)
+
+
+@needs_bpy
+def test_a_graded_neutral_frame_under_noise_and_jpeg_comes_back_neutral(registered):
+    """kaiju's black background, clipped by the grade, is lifted off 0 by the noise and the JPEG."""
+    from rigfit_trainer.methods.base import Budget, RegContext
+    from rigfit_trainer.pipeline import build_method
+
+    folder = registered("kaiju")
+    with neutral_scene(folder) as (reg, space, render, neutral, drift):
+        gain, offset = GRADES[2]
+        target = _jpeg(_grade(neutral, gain, offset), np.random.default_rng(9), quality=64)
+        method = build_method("flow", {}, RegContext.load(folder, reg))
+        px = drift(method.fit(target, space, render, Budget(renders=60)).u)
+        print(f"grade {gain} {offset}, noise and JPEG: drift {px.mean():.3f} px (max {px.max():.2f})")
+        assert px.mean() < 0.05, px.mean()

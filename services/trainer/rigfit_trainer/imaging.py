@@ -30,11 +30,12 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     `reference` by a gain and an offset per channel, fitted (least squares, refitted without outliers) on
     pixel pairs of `reference` and img moved onto it (`coords`: (H, W, 2) float32 cv2.remap coordinates into
     img, e.g. their optical flow; `valid`: (H, W) bool where that motion is trusted), blurred, where the
-    reference is flat (what the motion leaves misaligned changes little there) and img is neither clipped nor
-    near a clipped pixel. A channel keeps its colours unless the pairs differ by MIN_GRADE levels (median) and
-    its map lowers that by COLOUR_GAIN (a clean frame's expression or turned head is no grade). Returns (the
-    mapped image (img itself when no channel is graded), (2, 3) the range that a reference-coloured image
-    must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
+    reference is flat (what the motion leaves misaligned changes little there), neither at 0 nor at 255 (a
+    render's empty background: noise and JPEG lift what a grade clipped there off 0), and img is neither
+    clipped nor near a clipped pixel. A channel keeps its colours unless the pairs differ by MIN_GRADE levels
+    (median) and its map lowers that by COLOUR_GAIN (a clean frame's expression or turned head is no grade).
+    Returns (the mapped image (img itself when no channel is graded), (2, 3) the range that a
+    reference-coloured image must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
     import cv2
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
@@ -52,6 +53,7 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     for c in range(3):
         inside = cv2.erode(((img[..., c] > 0) & (img[..., c] < 255)).astype(np.uint8), kernel)
         ok = flat & valid & cv2.remap(inside, coords, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
+        ok &= cv2.erode(((reference[..., c] > 0) & (reference[..., c] < 255)).astype(np.uint8), kernel).astype(bool)
         x, y = rb[..., c][ok], fb[..., c][ok]
         if len(x) < 100 or x.std() < 2.0:
             continue

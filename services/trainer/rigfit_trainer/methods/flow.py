@@ -68,7 +68,7 @@ import numpy as np
 from rigfit_trainer.imaging import affine_loss, clamp, match_colour, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dense_flow,
-                                                huber, onto, sample_field, setup_for,
+                                                huber, onto, refine_shift, sample_field, setup_for,
                                                 similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
 from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
@@ -285,7 +285,7 @@ class Method:
             # the flow followed little of the face: the motion may be too large for it. A second descent starts
             # from the image aligned onto the target; the better of the two (by pixel loss) is the fit
             why = self._descend(s, target, tracker, view_of, u0, aligned, min_gain, align=False, hold=False)[0]
-        self._keep_start(s, tracker, goal, u0, start_img, warm)
+        self._keep_start(s, tracker, target, goal, u0, start_img, warm)
         if tracker.best_image is not None:  # the loss reported: the fit's image against the frame as given
             tracker.best_loss = pixel_loss(prepare(tracker.best_image), prepare(given))
         return tracker.result(why)
@@ -297,19 +297,21 @@ class Method:
             return float(self.options.keep_start)
         return CHANNEL_KEEP_START
 
-    def _keep_start(self, s: FlowSetup, tracker: Tracker, goal: np.ndarray, u0: np.ndarray, start_img: list,
-                    warm: bool) -> None:
+    def _keep_start(self, s: FlowSetup, tracker: Tracker, target: np.ndarray, goal: np.ndarray, u0: np.ndarray,
+                    start_img: list, warm: bool) -> None:
         """A face change must explain the frame better than the start pose under the fit's similarity (the
-        frame's shift and scale alone), or under the similarity a descent's first flow measured, does. From
-        neutral, a fit that lowers the colour-blind loss (imaging.affine_loss) of that start by less than the
-        fraction `keep_start` is noise: the start is the fit (`self.start_gain`: the fraction; None when nothing
-        was fitted)."""
+        frame's shift and scale alone), or under the similarity a descent's first flow measured, does (from a
+        cold start, each also with the sub-pixel rest of the frame's shift: flow_setup.refine_shift). From neutral,
+        a fit that lowers the colour-blind loss (imaging.affine_loss) of that start by less than the fraction
+        `keep_start` is noise: the start is the fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
         # the start under the fit's S, or under the frame's S as the first flow of a descent measured it (from
         # the start's own image: later flows see a face that noise may have moved), whichever is closer
         sims = [self.similarity, *self._frame_sims]
+        sims += [] if warm else [x + d for x in sims if (d := refine_shift(
+            s, s.warp(start_img[0], x), target, float(self.options.blur))) is not None]  # the shift's rest
         warped = [s.warp(start_img[0], sim) for sim in sims]
         views = [prepare(clamp(w, self._bounds)) for w in warped]
         losses = [affine_loss(v, goal) for v in views]
@@ -324,9 +326,7 @@ class Method:
         """The frame similarity of a rig with a head row and no static anchors in view, a bust (a shift; once
         measured it stays): where the solve points' flow agrees on one shift of at least `stab_min_px`
         (flow_frame.frame_shift). A bust's head and the frame's shift explain its flow alike, and the data
-        cannot split them. (On a rig with static anchors their S stands:
-        taking the points' shift there where the anchors agreed with it gave a small head translation of a
-        clean frame to the frame, docs/fitting.md.)"""
+        cannot split them. (With static anchors in view their S stands: docs/fitting.md.)"""
         if frame is not None:
             return frame
         t = frame_shift(self._flow, self.options, float(self.options.stab_min_px))

@@ -264,19 +264,29 @@ def align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float)
         return _align_rigid(s, view, target, blur)
 
 
-def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
+def refine_shift(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float) -> np.ndarray | None:
+    """The sub-pixel translation (as a similarity's (tx, ty, 0, 0)) that moves the view onto the target, by ECC
+    at full resolution: what is left of a whole-frame shift once a similarity has taken most of it. None if
+    ECC fails."""
+    with timed("align"):
+        return _align_rigid(s, view, target, blur, translation=True)
+
+
+def _align_rigid(s: FlowSetup, view: np.ndarray, target: np.ndarray, blur: float,
+                 translation: bool = False) -> np.ndarray | None:
     import cv2
 
     a = normalised_gray(view, max(blur, 2.0 * s.scale)).astype(np.float32)
     b = normalised_gray(target, max(blur, 2.0 * s.scale)).astype(np.float32)
     warp = np.eye(2, 3, dtype=np.float32)
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 60, 1e-4)
+    motion, levels = (cv2.MOTION_TRANSLATION, (1,)) if translation else (cv2.MOTION_EUCLIDEAN, (4, 2, 1))
     try:
-        for level in sorted({max(1.0, lv * s.scale) for lv in (4, 2, 1)}, reverse=True):  # coarse to fine
+        for level in sorted({max(1.0, lv * s.scale) for lv in levels}, reverse=True):  # coarse to fine
             sa, sb = (cv2.resize(x, None, fx=1 / level, fy=1 / level, interpolation=cv2.INTER_AREA) for x in (a, b))
             w = warp.copy()
             w[:, 2] /= level
-            _, w = cv2.findTransformECC(sa, sb, w, cv2.MOTION_EUCLIDEAN, crit, None, 5)
+            _, w = cv2.findTransformECC(sa, sb, w, motion, crit, None, 5)
             warp = w.copy()
             warp[:, 2] *= level
     except cv2.error:
