@@ -5,6 +5,8 @@
         [--frames 36] [--segment 9] [--head-motion] [--options JSON] [--seed S] [--work var/bench]
         [--out var/bench/sequence.jsonl] [--prepare]
 
+--rigs: any of bench/targets.py's rigs or bench/zoo.py's bundled base rigs (rocketbox_f01, sumerian_*).
+
 The issue-6 goal counts seconds per frame as "the mean over a sequence of at least 30 frames, after per-rig
 preparation". bench/fit.py fits independent frames, each from neutral; this script measures the path a video
 takes: `rigfit_trainer.pipeline.fit_frames` (`rigfit fit`: the pipeline the trainer daemon uses too) with the
@@ -40,6 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fit as bench_fit  # noqa: E402  (bench/fit.py: RigRun, the GT generators, the metric helpers)
 import targets  # noqa: E402
+import zoo  # noqa: E402  (bench/zoo.py: its bundled base rigs)
 from rigfit_proto.pose import Pose  # noqa: E402
 from rigfit_renderer.metric import frame_metrics  # noqa: E402
 from rigfit_trainer.pipeline import fit_frames  # noqa: E402
@@ -144,6 +147,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/sequence.jsonl")
     args = ap.parse_args(argv)
     args.rigs, args.kinds = args.rigs.split(","), args.kinds.split(",")
+    targets.RIGS.update({k: v for k, v in zoo.BASE_RIGS.items() if v is not None})  # the zoo's bundled rigs too
     for bad in [r for r in args.rigs if r not in targets.RIGS] + [k for k in args.kinds if k not in bench_fit.KINDS]:
         ap.error(f"unknown rig or kind {bad!r}")
     if args.frames < 1 or args.segment < 1:

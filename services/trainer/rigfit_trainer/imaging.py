@@ -19,6 +19,7 @@ def prepare(img: np.ndarray) -> np.ndarray:
 
 FLAT_BLUR = 3.0  # px of a 256-pixel frame: the blur before colours are compared (noise, flow's errors)
 FLAT_SLOPE = 0.5  # levels per px: the reference is "flat" below this slope (after the blur)
+CLIP_NOISE = 6.0  # levels: what noise and JPEG leave of a clipped black (white), blurred
 CLIPPED_SHARE = 0.001  # of the frame: at 0 (255) in a channel, that many pixels or more mean the grade clipped it
 MIN_GRADE = 3.0  # levels: the pairs' median difference below which a channel is taken as ungraded
 COLOUR_GAIN = 0.5  # a channel's map is applied only where it lowers the pairs' median residual by this share
@@ -30,12 +31,13 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     `reference` by a gain and an offset per channel, fitted (least squares, refitted without outliers) on
     pixel pairs of `reference` and img moved onto it (`coords`: (H, W, 2) float32 cv2.remap coordinates into
     img, e.g. their optical flow; `valid`: (H, W) bool where that motion is trusted), blurred, where the
-    reference is flat (what the motion leaves misaligned changes little there), neither at 0 nor at 255 (a
-    render's empty background: noise and JPEG lift what a grade clipped there off 0), and img is neither
-    clipped nor near a clipped pixel. A channel keeps its colours unless the pairs differ by MIN_GRADE levels
-    (median) and its map lowers that by COLOUR_GAIN (a clean frame's expression or turned head is no grade).
-    Returns (the mapped image (img itself when no channel is graded), (2, 3) the range that a
-    reference-coloured image must be clamped to, `clamp`, to lose what the grade's clipping lost in img)."""
+    reference is flat (what the motion leaves misaligned changes little there), img is neither clipped nor
+    near a clipped pixel, and not near where the reference is at 0 (255) with blurred img within CLIP_NOISE
+    of it (a render's empty background that the grade clipped: noise and JPEG lift it off 0). A channel keeps
+    its colours unless the pairs differ by MIN_GRADE levels (median) and its map lowers that by COLOUR_GAIN
+    (a clean frame's expression or turned head is no grade). Returns (the mapped image (img itself when no
+    channel is graded), (2, 3) the range that a reference-coloured image must be clamped to, `clamp`, to lose
+    what the grade's clipping lost in img)."""
     import cv2
 
     sigma = FLAT_BLUR * max(img.shape[:2]) / 256.0
@@ -53,7 +55,9 @@ def match_colour(img: np.ndarray, reference: np.ndarray, coords: np.ndarray,
     for c in range(3):
         inside = cv2.erode(((img[..., c] > 0) & (img[..., c] < 255)).astype(np.uint8), kernel)
         ok = flat & valid & cv2.remap(inside, coords, None, cv2.INTER_NEAREST, borderValue=0).astype(bool)
-        ok &= cv2.erode(((reference[..., c] > 0) & (reference[..., c] < 255)).astype(np.uint8), kernel).astype(bool)
+        ref_c, tgt_c = reference[..., c], fb[..., c]  # the render black (white) and the target too, but for noise:
+        lost = ((ref_c == 0) & (tgt_c <= CLIP_NOISE)) | ((ref_c == 255) & (tgt_c >= 255 - CLIP_NOISE))
+        ok &= ~cv2.dilate(lost.astype(np.uint8), kernel).astype(bool)  # a clip that the grade may hide
         x, y = rb[..., c][ok], fb[..., c][ok]
         if len(x) < 100 or x.std() < 2.0:
             continue
