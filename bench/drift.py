@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     out = a.out or a.work / "drift.jsonl"
     out.parent.mkdir(parents=True, exist_ok=True)
-    targets.RIGS.update({k: v for k, v in zoo.BASE_RIGS.items() if v is not None})
+    targets.RIGS.update(zoo.BUNDLED)
     args = bench_fit.parse_args(["--work", str(a.work), "--head-motion", "--expressions", "neutral", "--random", "0"])
     pool = bench_fit.LazyPool(args.workers)
     lines = ["| rig | kind | seeds | drift mean px | max | seeds > 0.3 px | s/frame |", "|---|---|---|---|---|---|---|"]

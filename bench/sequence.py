@@ -147,7 +147,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=REPO / "var/bench/sequence.jsonl")
     args = ap.parse_args(argv)
     args.rigs, args.kinds = args.rigs.split(","), args.kinds.split(",")
-    targets.RIGS.update({k: v for k, v in zoo.BASE_RIGS.items() if v is not None})  # the zoo's bundled rigs too
+    targets.RIGS.update(zoo.BUNDLED)  # the zoo's bundled rigs too
     for bad in [r for r in args.rigs if r not in targets.RIGS] + [k for k in args.kinds if k not in bench_fit.KINDS]:
         ap.error(f"unknown rig or kind {bad!r}")
     if args.frames < 1 or args.segment < 1:

@@ -47,6 +47,7 @@ BASE_RIGS = {"sample": targets.RIGS["sample"], "kaiju": REPO / "rigs/kaiju/kaiju
 VARIANTS = ("base", "units:0.01", "units:0.1", "units:100", "applied:0.1", "rotated", "parent_empty", "posed",
             "jaw_children", "no_head_name", "no_textures", "preserve_volume", "subdivision",
             "bone_parented", "eye_shell", "fbx", "gltf")
+BUNDLED = {k: v for k, v in BASE_RIGS.items() if v is not None}  # the base rigs that are files in the repo
 TEXTURED = {"godette", "sumerian_alien", "sumerian_cristine"}
 GENERATED = {"rigify": [REPO / "tests/fixtures/make_rigify_rig.py", "--face"]}  # rigs made from Blender's metarigs
 NO_JAW = {"kaiju", "godette"}  # rigs left out of jaw_children: kaiju's jaw (`Chin`) hangs below `Nose`, not the

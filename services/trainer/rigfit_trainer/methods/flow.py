@@ -307,12 +307,13 @@ class Method:
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
-        # the start under the fit's S, or under the frame's S as the first flow of a descent measured it (from
-        # the start's own image: later flows see a face that noise may have moved), whichever is closer
+        # the start under the fit's S or a descent's first flow's (of the start's own image), whichever is closer
         sims = [self.similarity, *self._frame_sims]
-        sims += [] if warm else [x + d for x in sims if (d := refine_shift(
-            s, s.warp(start_img[0], x), target, float(self.options.blur))) is not None]  # the shift's rest
         warped = [s.warp(start_img[0], sim) for sim in sims]
+        if not warm:  # each also with the sub-pixel rest of the frame's shift
+            rests = [x + d for x, w in zip(sims, warped)
+                     if (d := refine_shift(s, w, target, self.options.blur)) is not None]
+            sims, warped = sims + rests, warped + [s.warp(start_img[0], x) for x in rests]
         views = [prepare(clamp(w, self._bounds)) for w in warped]
         losses = [affine_loss(v, goal) for v in views]
         pick = int(np.argmin(losses))
