@@ -13,7 +13,8 @@ registration, ground truths and targets of bench/targets.py (base: every set but
 clean, degraded, warped; a variant: the medium-size region GTs and the neutral frame, clean and degraded), and
 the fits of bench/fit.py (one embedded pool) with the rig's default method (`flow` when the registration's rig
 model is exact or approximate, else `approximator`) and the `neutral` pseudo-method, from the neutral pose, with the default
-budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults. Rows go to --out (JSONL, resumable,
+budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults (`--no-head-motion`: the face alone, as a rig
+without a head row is fitted; use a separate --out). Rows go to --out (JSONL, resumable,
 bench/fit.py's format; rig names are `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and
 worst, the share of frames worse than neutral (ratio2d > 1), the mean ratio2d of the medium region GTs (what
 base and variants share), the drift of the neutral frame (mean px at face vertices: what a fit adds to a frame
@@ -172,6 +173,7 @@ def main(argv=None) -> int:
                     help="rigfit register --renderer for every rig (give each its own --work: registrations are cached)")
     ap.add_argument("--view", default=None, help="bench/fit.py --view for every fit (use a separate --out)")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--no-head-motion", action="store_true", help="GTs and fits without head motion (the face alone)")
     a = ap.parse_args(argv)
     if a.renderer:
         targets.REGISTER_ARGS[:] = ["--renderer", a.renderer]
@@ -197,8 +199,8 @@ def main(argv=None) -> int:
             except (RuntimeError, subprocess.TimeoutExpired) as e:
                 errors[name] = str(e).splitlines()[-1] if str(e) else type(e).__name__
                 continue
-            argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--random", str(n_random), "--head-motion",
-                        "--out", str(out), "--work", str(a.work)]
+            argv_fit = ["--rigs", name, "--methods", f"neutral,{method}", "--random", str(n_random),
+                        *([] if a.no_head_motion else ["--head-motion"]), "--out", str(out), "--work", str(a.work)]
             expressions = a.expressions
             if variant == "base" or a.quick:
                 argv_fit += ["--kinds", kinds]
@@ -221,7 +223,8 @@ def main(argv=None) -> int:
                     bench_fit.main([x for x in argv_fit if x != "--head-motion"] + ["--seed", seed])
             names.append(name)
     rows = [r for r in bench_fit.load_rows(out).values() if r["rig"] in names]
-    print("\n## rig zoo: default method, head motion, from neutral; ratio2d: 0 perfect, 1 = neutral\n")
+    motion = "no head motion" if a.no_head_motion else "head motion"
+    print(f"\n## rig zoo: default method, {motion}, from neutral; ratio2d: 0 perfect, 1 = neutral\n")
     print(summary(rows, errors))
     if len({r["rig"].partition("/")[2] for r in rows}) > 1:
         print("\n## each variant against its base, on the frames both fitted (kind, GT, seed)\n")

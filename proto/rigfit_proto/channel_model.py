@@ -10,13 +10,19 @@ ControlSpace's delta parameterisation: location = neutral + d, rotation = q_neut
     v(d) = neutral + sum_p linear[:, :, p] * d_p + quadratic[:, :, p] * d_p ** 2
 
 on the vertex rows `rows` (the others stay at `neutral`). `kind` "linear" has quadratic all zero. Channels
-absent from the model (a channel registration found locked, the head row) move nothing. The registration's
-`rig_model` (registration.json) records its kind and its error on held-out random poses.
+absent from the model (a channel registration found locked) move nothing. The registration's `rig_model`
+(registration.json) records its kind and its error on held-out random poses.
+
+The head control (optional; `head_bone` "" without one): the control an animator turns the head with. Its
+rotation R (a world rotation about the control's head `head_matrix[:3, 3]`, the control's world matrix at
+neutral) turns the face as a whole: v' = v + head_follow * (R - I) (v - pivot), after the channels, where
+`head_follow` (V,) is the share of the rotation each vertex follows (1 on the skull and face, 0 on the body,
+between on the neck), measured at registration. `head_basis` is the control's matrix_basis at neutral.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +48,14 @@ class ChannelModel:
     rows: np.ndarray  # (R,) int64 vertex rows some channel moves
     linear: np.ndarray  # (R, 3, P) float32 metres per channel unit
     quadratic: np.ndarray  # (R, 3, P) float32 metres per channel unit squared
+    head_bone: str = ""  # the head control ("": none)
+    head_matrix: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) its world matrix at neutral
+    head_basis: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) its matrix_basis at neutral
+    head_follow: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # (V,) or (0,) without
+
+    @property
+    def has_head(self) -> bool:
+        return bool(self.head_bone)
 
     @property
     def channels(self) -> list[tuple[str, int]]:
@@ -57,6 +71,7 @@ class ChannelModel:
         for name in ("channel_row", "mesh_names"):
             arrays[name] = np.asarray([str(s) for s in arrays[name]], dtype=np.str_).reshape(-1)
         arrays["kind"] = np.array(str(self.kind))
+        arrays["head_bone"] = np.array(str(self.head_bone))
         np.savez_compressed(path, format=np.array(FORMAT), **arrays)
         return path
 
@@ -75,11 +90,14 @@ class ChannelModel:
         fmt = str(data.pop("format", ""))
         if fmt != FORMAT:
             raise ChannelModelError(f"{path.name} has format {fmt or '(none)'!r}, expected {FORMAT!r}")
-        missing = [f.name for f in fields(cls) if f.name not in data]
+        required = [f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING]
+        missing = [name for name in required if name not in data]
         if missing:
             raise ChannelModelError(f"{path.name} lacks arrays: {', '.join(missing)}")
         data["kind"] = str(data["kind"])
-        model = cls(**{f.name: data[f.name] for f in fields(cls)})
+        if "head_bone" in data:
+            data["head_bone"] = str(data["head_bone"])
+        model = cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data})
         model.validate()
         return model
 
@@ -93,13 +111,17 @@ class ChannelModel:
             (self.neutral.shape == (v, 3), "neutral"),
             (r == 0 or (self.rows.min() >= 0 and self.rows.max() < v), "rows"),
             (self.linear.shape == (r, 3, p) and self.quadratic.shape == (r, 3, p), "coefficients"),
+            (not self.head_bone or (self.head_follow.shape == (v,) and self.head_matrix.shape == (4, 4)
+                                    and self.head_basis.shape == (4, 4)), "head control"),
         ]
         bad = [name for ok, name in checks if not ok]
         if bad:
             raise ChannelModelError(f"channel model arrays are inconsistent: {', '.join(bad)}")
 
-    def evaluate(self, deltas: dict[tuple[str, int], float] | np.ndarray | None = None) -> np.ndarray:
-        """(V, 3) world positions for channel deltas: {(row, axis): delta} (others 0) or a (P,) array."""
+    def evaluate(self, deltas: dict[tuple[str, int], float] | np.ndarray | None = None,
+                 head_rotation: np.ndarray | None = None) -> np.ndarray:
+        """(V, 3) world positions for channel deltas: {(row, axis): delta} (others 0) or a (P,) array, and the
+        head control turned by `head_rotation` ((3, 3) world rotation; None: not turned)."""
         d = np.zeros(len(self.channel_row))
         if isinstance(deltas, dict):
             index = {c: i for i, c in enumerate(self.channels)}
@@ -110,6 +132,10 @@ class ChannelModel:
             d = np.asarray(deltas, np.float64).reshape(-1)
         out = self.neutral.copy()
         out[self.rows] += self.linear.astype(np.float64) @ d + self.quadratic.astype(np.float64) @ (d * d)
+        if head_rotation is not None and self.has_head:
+            pivot = np.asarray(self.head_matrix, np.float64)[:3, 3]
+            turn = (out - pivot) @ (np.asarray(head_rotation, np.float64) - np.eye(3)).T
+            out += self.head_follow.astype(np.float64)[:, None] * turn
         return out
 
 

@@ -107,3 +107,23 @@ def test_plain_rigs_are_unchanged_by_the_rules():
     for inc, exc in ((None, None), (re.compile("tongue"), re.compile("lid"))):
         assert candidates(tree, "DEF-spine.006", inc, exc, facts, True) == candidates(tree, "DEF-spine.006", inc, exc)
     assert not cr.looks_like_control_rig(facts)
+
+
+def test_head_control_follows_the_copy_chain_to_a_bone_an_animator_turns():
+    copy = lambda t, **kw: cr.ConstraintFacts("COPY_TRANSFORMS", subtarget=t, **kw)  # noqa: E731
+    facts = {
+        "ORG-head": cr.BoneFacts("ORG-head", constraints=(copy("MCH-head"),)),
+        "MCH-head": cr.BoneFacts("MCH-head", constraints=(cr.ConstraintFacts("COPY_ROTATION", subtarget="head"),)),
+        "head": ctrl("head", "Torso"),
+        "DEF-head": cr.BoneFacts("DEF-head", deform=True, constraints=(copy("ORG-head"),)),
+    }
+    assert cr.head_control("DEF-head", facts) == "head"
+    assert cr.head_control("head", facts) == "head"  # a head bone that copies nothing is its own control
+    half = dict(facts, **{"ORG-head": cr.BoneFacts("ORG-head", constraints=(copy("head", influence=0.5),))})
+    assert cr.head_control("ORG-head", half) == "ORG-head"  # a partial copy: the head bone keeps its rotation
+    locked = dict(facts, head=ctrl("head", "Torso", lock_rotation=(True, True, True)))
+    assert cr.head_control("DEF-head", locked) is None
+    tracked = dict(facts, head=ctrl("head", "Torso", constraints=(cr.ConstraintFacts("DAMPED_TRACK"),)))
+    assert cr.head_control("DEF-head", tracked) is None  # its rotation is the rig's, not the animator's
+    loop = {"a": cr.BoneFacts("a", constraints=(copy("b"),)), "b": cr.BoneFacts("b", constraints=(copy("a"),))}
+    assert cr.head_control("a", loop) is None

@@ -55,7 +55,13 @@ def test_rigify_controls_are_what_an_animator_keys(registered, rigify_facts):
     for n in PRIMARY:
         assert n in names, n
     assert 20 <= len(names) <= 40, names  # the primary face controls, not every bone that moves a vertex
-    assert reg.model_extra["control_rig"] == {"tweakers": False}
+    control = reg.model_extra["control_rig"]
+    assert control["tweakers"] is False
+    # the head bone (ORG-spine.006) copies the `head` control: the channel model's head row, with its error on
+    # held-out poses that also turn the head (of the face height)
+    head = control["head_control"]
+    assert head["name"] == "head" and animator_control(facts["head"]), head
+    assert 0 < head["heldout_mean_face"] < 0.02 and head["heldout_max_face"] < 0.3, head
 
 
 def test_rigify_excluded_reasons(registered):
@@ -78,7 +84,8 @@ def test_rigify_tweakers_with_the_option(registered, rigify_tweakers, rigify_fac
         assert n in names, n
     for n in names:
         assert animator_control(rigify_facts["facts"][n]), n
-    assert rigify_tweakers.model_extra["control_rig"] == {"tweakers": True}
+    control = rigify_tweakers.model_extra["control_rig"]
+    assert control["tweakers"] is True and control["head_control"]["name"] == "head"
     assert not any(e.reason.startswith("tweaker") for e in rigify_tweakers.excluded_bones)
 
 

@@ -129,3 +129,65 @@ def test_keep_start_defaults_to_the_channel_value_only_on_a_channel_model():
     assert flow.Method()._keep_start_fraction(channel) == flow.CHANNEL_KEEP_START > 0
     assert flow.Method(keep_start=0.0)._keep_start_fraction(channel) == 0.0  # given: as given
     assert flow.Method(keep_start=0.3)._keep_start_fraction(lbs) == 0.3
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    r = np.eye(3)
+    r[i, i], r[i, j], r[j, i], r[j, j] = c, -s, s, c
+    return r
+
+
+def with_head(m: ChannelModel, seed=2) -> ChannelModel:
+    rng = np.random.default_rng(seed)
+    frame = _rot(0, 90) @ _rot(2, 30)  # the control's axes in the world (a Y-up bone in a Z-up scene, turned)
+    m.head_bone = "head"
+    m.head_matrix = np.eye(4)
+    m.head_matrix[:3, :3], m.head_matrix[:3, 3] = 0.5 * frame, [0.1, -0.2, 1.5]  # scaled: only its rotation counts
+    m.head_basis = np.eye(4)
+    m.head_follow = rng.uniform(0, 1, m.n_vertices).astype(np.float32)
+    m.head_follow[:3] = [0.0, 1.0, 0.5]
+    return m
+
+
+def test_the_head_control_turns_the_face_about_its_head_by_each_vertex_share(tmp_path):
+    m, space = with_head(fake_model()), Space()
+    space.head_row = 2
+    tcm = TorchChannelModel(m, space)
+    rng = np.random.default_rng(3)
+    u = np.where(space.free, rng.uniform(0, 1, (2, 3, 6)), space.neutral())
+    got = tcm(torch.as_tensor(u)).numpy()
+    frame = m.head_matrix[:3, :3] / 0.5
+    for b in range(2):
+        d = space.lo + u[b] * (space.hi - space.lo)
+        local = _rot(2, d[2, 5]) @ _rot(1, d[2, 4]) @ _rot(0, d[2, 3])  # Blender's Euler XYZ: R = Rz Ry Rx
+        face = m.evaluate({("jaw", 3): d[0, 3], ("jaw", 0): d[0, 0], ("lip", 1): d[1, 1]})
+        want = face + m.head_follow[:, None] * ((face - m.head_matrix[:3, 3]) @ (frame @ local @ frame.T - np.eye(3)).T)
+        np.testing.assert_allclose(got[b], want, atol=1e-6)
+        np.testing.assert_allclose(got[b, 0], face[0], atol=1e-12)  # follow 0: not turned
+        np.testing.assert_allclose(m.evaluate({("jaw", 3): d[0, 3], ("jaw", 0): d[0, 0], ("lip", 1): d[1, 1]},
+                                              head_rotation=frame @ local @ frame.T), want, atol=1e-9)
+    np.testing.assert_allclose(tcm(torch.as_tensor(space.neutral())).numpy()[0], m.neutral, atol=1e-12)
+    rows = np.array([0, 2, 4, 9])  # rows the channels never move turn with the head too
+    np.testing.assert_allclose(tcm(torch.as_tensor(u), rows=rows).numpy(), got[:, rows], atol=1e-12)
+    ut = torch.as_tensor(u, dtype=torch.float64).requires_grad_(True)
+    tcm(ut).sum().backward()
+    assert float(ut.grad[:, 2, 3:].abs().min()) > 0
+    m.save(tmp_path)
+    back = ChannelModel.load(tmp_path)
+    assert back.head_bone == "head" and back.has_head
+    np.testing.assert_array_equal(back.head_follow, m.head_follow)
+
+
+def test_a_channel_model_without_head_arrays_still_loads(tmp_path):
+    m = fake_model()
+    arrays = {k: v for k, v in np.load(m.save(tmp_path)).items() if not k.startswith("head_")}
+    np.savez(tmp_path / "old.npz", **arrays)
+    old = ChannelModel.load(tmp_path / "old.npz")
+    assert not old.has_head and old.head_follow.shape == (0,)
+    space = Space()
+    space.head_row = 2
+    u = space.neutral()
+    u[2, 3:] = 0.9  # a head row the model has no control for moves nothing
+    np.testing.assert_allclose(TorchChannelModel(old, space)(torch.as_tensor(u)).numpy()[0], old.neutral, atol=1e-12)

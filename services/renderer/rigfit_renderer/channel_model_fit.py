@@ -217,5 +217,26 @@ def fit_and_check(folder, reg: Registration, support: dict[str, np.ndarray] | No
     kind = min(results, key=lambda k: (float(results[k][1].mean()) if results[k][1].size else 0.0, order.index(k)))
     m, errs = results[kind]
     if m is not None:
+        control = ((getattr(reg, "model_extra", None) or {}).get("control_rig") or {}).get("head_control")
+        if control:
+            _add_head(m, reg, control, poser, held, meshes, face)
         m.save(folder)
     return kind, _held_out(errs, face), time.perf_counter() - t0
+
+
+def _add_head(m: ChannelModel, reg: Registration, control: dict, poser: "_Poser", held: list, meshes: list[str],
+              face: float) -> None:
+    """The head control's follow weights in the channel model (head_follow.py); its held-out error in the
+    registration's `control_rig.head_control` (max_face / mean_face: of the face height)."""
+    from .head_follow import measure
+
+    try:
+        poser.set({})
+        hf = measure(poser.arm, control["name"], meshes, m.neutral,
+                     [((lambda d=d: poser.set(d)), m.evaluate(d)) for d in held])
+    finally:
+        poser.restore()
+        evaluated_positions(meshes)
+    m.head_bone, m.head_matrix, m.head_basis, m.head_follow = hf.name, hf.matrix, hf.basis, hf.follow
+    control.update(heldout_max_face=hf.heldout_max_m / face, heldout_mean_face=hf.heldout_mean_m / face)
+    log.info("head control %s: held-out max %.4g m, mean %.4g m", hf.name, hf.heldout_max_m, hf.heldout_mean_m)

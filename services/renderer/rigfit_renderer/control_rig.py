@@ -47,6 +47,7 @@ class ConstraintFacts:
     muted: bool = False
     offset: bool = False
     same_rig: bool = True
+    subtarget: str = ""  # the target bone, when it targets one of the same armature
 
 
 @dataclass(frozen=True)
@@ -117,6 +118,30 @@ def exclusion(f: BoneFacts) -> str | None:
             return f"driven by its own {', '.join(kinds)}: nothing left to key"
         return "every location and rotation channel locked"
     return None
+
+
+_COPIES = ("COPY_TRANSFORMS", "COPY_ROTATION")  # what makes a head bone follow a control's rotation as it is
+
+
+def head_control(head: str, facts: dict[str, BoneFacts]) -> str | None:
+    """The bone an animator turns the head of a control rig with: the end of the chain of full-influence
+    COPY_TRANSFORMS / COPY_ROTATION constraints (no offset, a bone of the same rig, the last such constraint of
+    each bone wins) from the head bone `head` (the head bone itself when it copies nothing), when that bone's
+    rotation is its own to key: not every axis locked, not replaced by a constraint or driver. None otherwise
+    (a chain that ends at a helper the rig turns itself)."""
+    name, seen = head, {head}
+    while True:
+        f = facts.get(name)
+        src = [c.subtarget for c in (f.constraints if f else ()) if c.type in _COPIES and not c.muted
+               and c.influence >= FULL and not c.offset and c.same_rig and c.subtarget in facts]
+        if not src or src[-1] in seen:
+            break
+        name = src[-1]
+        seen.add(name)
+    f = facts.get(name)
+    if f is None or f.hidden or all(f.lock_rotation) or "rotation" in overridden(f):
+        return None
+    return name
 
 
 TWEAKER_REASON = "tweaker (bone collection {}): registered with --tweakers"

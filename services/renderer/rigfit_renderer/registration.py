@@ -96,6 +96,9 @@ def register_rig(rig_path: str | Path, out_dir: str | Path, *, armature: str | N
         is_control_rig = control_rig.looks_like_control_rig(facts)
         if is_control_rig:  # plain rigs: the document exactly as before
             reg.control_rig = {"tweakers": tweakers}
+            turn = control_rig.head_control(head.bone, facts)  # the channel model's head row (head_follow.py)
+            if turn is not None and turn not in {c.name for c in facial}:
+                reg.control_rig["head_control"] = {"name": turn}
         save_scene(out, reg)
     engine = BlenderEngine()
     engine.load(out)

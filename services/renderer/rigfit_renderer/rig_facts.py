@@ -21,7 +21,8 @@ def _constraint(c: bpy.types.Constraint, arm: bpy.types.Object) -> ConstraintFac
     targets = [t.target for t in c.targets] if c.type == "ARMATURE" else [getattr(c, "target", None)]
     return ConstraintFacts(type=c.type, influence=float(c.influence), muted=bool(c.mute),
                            offset=bool(getattr(c, "use_offset", False)) or mix not in ("REPLACE", None),
-                           same_rig=any(t == arm for t in targets))
+                           same_rig=any(t == arm for t in targets),
+                           subtarget=str(getattr(c, "subtarget", "") or "") if getattr(c, "target", None) == arm else "")
 
 
 def _driven(arm: bpy.types.Object) -> dict[str, set[str]]:

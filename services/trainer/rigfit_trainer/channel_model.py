@@ -6,8 +6,10 @@ with the interface of rig_model.TorchRigModel (forward(u, rows=...), project, dt
 
 u maps to deltas as ControlSpace.deltas (d = lo + clip(u, 0, 1) * (hi - lo) on free axes); a space channel
 (row name, axis) the model holds moves the vertices by linear * d + quadratic * d^2 (rigfit_proto.
-channel_model); a channel it lacks (the head row, a channel registration found locked) moves nothing. Shape-key
-rows count as channels "MESH/KEY" axis 0 (delta = value - the rig's neutral value).
+channel_model); a channel it lacks (a channel registration found locked) moves nothing. Shape-key rows count
+as channels "MESH/KEY" axis 0 (delta = value - the rig's neutral value). The space's head row, when it is the
+model's head control (params.head_row), turns the result about the control's head by its rotation deltas
+(Euler XYZ in the control's own axes), each vertex by its `head_follow` share (rigfit_proto.channel_model).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import torch
 from rigfit_proto.channel_model import ChannelModel
 
 from .params import ControlSpace
-from .rig_model import TorchRigModel
+from .rig_model import TorchRigModel, euler_xyz_to_quat, quat_to_matrix
 
 
 class TorchChannelModel(torch.nn.Module):
@@ -54,6 +56,24 @@ class TorchChannelModel(torch.nn.Module):
         where = np.full(model.n_vertices, -1, np.int64)
         where[np.asarray(model.rows, np.int64)] = np.arange(len(model.rows))
         self._where = where
+        head = getattr(space, "head_row", None)
+        self.head = head if head is not None and model.has_head and space.names[head] == model.head_bone else None
+        if self.head is not None:
+            m = np.asarray(model.head_matrix, np.float64)
+            self.register_buffer("pivot", t(m[:3, 3]), persistent=False)
+            self.register_buffer("frame", t(m[:3, :3] / np.maximum(np.linalg.norm(m[:3, :3], axis=0), 1e-12)),
+                                 persistent=False)
+            self.register_buffer("follow", t(model.head_follow), persistent=False)
+
+    def _turn(self, u: torch.Tensor, pos: torch.Tensor, sel) -> torch.Tensor:
+        """pos (B, N, 3) of the vertex rows `sel` (None: all) turned by the head row of u (B, C, 6)."""
+        r = self.head
+        lo, hi = self.lo.reshape(-1, 6)[r, 3:], self.hi.reshape(-1, 6)[r, 3:]
+        deg = lo + torch.clamp(u[:, r, 3:], 0.0, 1.0) * (hi - lo)  # (B, 3)
+        turn = self.frame @ quat_to_matrix(euler_xyz_to_quat(deg)) @ self.frame.T  # (B, 3, 3) world
+        turn = turn - torch.eye(3, dtype=self.dtype, device=self.device)
+        follow = self.follow if sel is None else self.follow[torch.as_tensor(sel, device=self.device)]
+        return pos + follow[None, :, None] * torch.einsum("bij,bnj->bni", turn, pos - self.pivot)
 
     def deltas(self, u: torch.Tensor) -> torch.Tensor:
         """(B, P') the deltas of the channels this model moves."""
@@ -74,14 +94,14 @@ class TorchChannelModel(torch.nn.Module):
         moved = torch.einsum("rip,bp->bri", self.lin, d) + torch.einsum("rip,bp->bri", self.quad, d * d)
         if rows is None:
             out = self.neutral.expand(batch, -1, -1).clone()
-            return out.index_copy(1, self.rows_t, self.neutral[self.rows_t] + moved) if len(self.rows_t) else out
+            out = out.index_copy(1, self.rows_t, self.neutral[self.rows_t] + moved) if len(self.rows_t) else out
+            return out if self.head is None else self._turn(u, out, None)
         sel = np.asarray(rows.cpu().numpy() if isinstance(rows, torch.Tensor) else rows, np.int64)
         pos = self._where[sel]
-        base = self.neutral[torch.as_tensor(sel, device=self.device)].expand(batch, -1, -1)
+        out = self.neutral[torch.as_tensor(sel, device=self.device)].expand(batch, -1, -1).clone()
         hit = np.flatnonzero(pos >= 0)
-        if not len(hit):
-            return base.clone()
-        add = torch.zeros(batch, len(sel), 3, dtype=self.dtype, device=self.device)
-        add = add.index_copy(1, torch.as_tensor(hit, device=self.device),
-                             moved[:, torch.as_tensor(pos[hit], device=self.device)])
-        return base + add
+        if len(hit):
+            add = torch.zeros(batch, len(sel), 3, dtype=self.dtype, device=self.device)
+            out = out + add.index_copy(1, torch.as_tensor(hit, device=self.device),
+                                       moved[:, torch.as_tensor(pos[hit], device=self.device)])
+        return out if self.head is None else self._turn(u, out, sel)

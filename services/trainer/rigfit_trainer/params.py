@@ -40,7 +40,9 @@ registration; older registrations lack it and the head is taken as unconnected, 
 their bones). No head row (head_row returns None, with the reason) without a readable rig model, when the head
 bone is not in it, or when the rig model takes the head's pose as exported (`bone_fixed`: constraints or
 drivers). Bones below the head that the rig model fixes do not follow the head there (HeadRow.note says so;
-the renders, and so render-only methods, are right).
+the renders, and so render-only methods, are right). A rig fitted on a channel model (a control rig:
+registration.json rig_model.kind "linear" / "quadratic") has the head control of that model as its head row
+instead (the bone its head bone copies: rotation only), or none when the model has no head control.
 """
 
 from __future__ import annotations
@@ -140,6 +142,8 @@ def head_row(reg: Registration, reg_dir: str | Path, why: list[str] | None = Non
             why.append(reason)
         return None
 
+    if reg.rig_model is not None and reg.rig_model.kind in ("linear", "quadratic"):  # fitted on the channel model
+        return _channel_head_row(reg_dir, none)
     name = reg.head_bone
     try:
         model = RigModel.load(reg_dir)
@@ -187,6 +191,27 @@ def head_row(reg: Registration, reg_dir: str | Path, why: list[str] | None = Non
                 f"({', '.join(fixed[:4])}): the rig model holds them at their neutral pose when the head moves")
     return HeadRow(name=name, location=tuple(map(float, basis[:3, 3])), rotation_quaternion=tuple(map(float, rot)),
                    lo=(*map(float, 0.0 - d), -r, -r, -r), hi=(*map(float, d), r, r, r), note=note)
+
+
+def _channel_head_row(reg_dir: str | Path, none) -> HeadRow | None:
+    """A control rig's head row: the head control of its channel model (rigfit_proto.channel_model), rotation
+    only (HEAD_ROTATION_DEG each way; moving a control rig's head control stretches its neck), or none()."""
+    from rigfit_proto.channel_model import ChannelModel, ChannelModelError
+
+    try:
+        model = ChannelModel.load(reg_dir)
+    except ChannelModelError as e:
+        return none(f"no channel model to read the head control from ({e})")
+    if not model.has_head:
+        return none("the channel model has no head control (registration found none the head bone follows)")
+    basis = np.asarray(model.head_basis, np.float64)
+    scale = np.linalg.norm(basis[:3, :3], axis=0)
+    if not np.all(scale > 1e-12):
+        return none(f"head control {model.head_bone!r} has a zero scale")
+    r = HEAD_ROTATION_DEG
+    return HeadRow(name=model.head_bone, location=tuple(map(float, basis[:3, 3])),
+                   rotation_quaternion=tuple(map(float, _matrix_quat(basis[:3, :3] / scale))),
+                   lo=(0.0, 0.0, 0.0, -r, -r, -r), hi=(0.0, 0.0, 0.0, r, r, r))
 
 
 class ControlSpace:
