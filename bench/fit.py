@@ -26,7 +26,8 @@ face height, s/frame, renders/frame.
 --head-motion adds a seeded head pose (within 30% of the head row's range, params.head_row) to every GT but the
 neutral one and
 fits the space with the head row (as `rigfit fit`'s default head_motion does); the metric then includes the
-head's motion (face vertices in world space). Use a separate --out.
+head's motion (face vertices in world space). --head-amount F: that share of the range instead (0: GTs of the
+face alone, fitted with the head row as `rigfit fit`'s defaults do). Use a separate --out.
 --start encoder starts each fit where `rigfit fit` starts a first frame with a prepared rig: the better of
 neutral and the start encoder's prediction (rigfit_trainer.fit.start_point; 1 render, counted and timed with
 the fit); a rig without start_encoder.pt gets one trained first (rigfit_trainer.start_encoder.prepare, its
@@ -144,7 +145,8 @@ class RigRun:
                     continue
                 u = self.space.neutral()
                 rng = np.random.default_rng([args.seed, zlib.crc32(g.name.encode()), 99])
-                u[hr] = np.clip(u[hr] + np.where(self.space.free[hr], rng.uniform(-0.3, 0.3, 6), 0.0), 0, 1)
+                amount = float(getattr(args, "head_amount", 0.3))
+                u[hr] = np.clip(u[hr] + np.where(self.space.free[hr], rng.uniform(-amount, amount, 6), 0.0), 0, 1)
                 ch = self.space.to_pose(u).bones[head.name]
                 moved.append(targets.GT(g.name, g.set, Pose(bones={**g.pose.bones, head.name: ch},
                                                             shape_keys=g.pose.shape_keys), None))
@@ -316,6 +318,8 @@ def parse_args(argv):
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--head-motion", action="store_true",
                     help="every GT also moves the head (seeded, 30%% of the head row's range); methods fit the head row")
+    ap.add_argument("--head-amount", type=float, default=0.3,
+                    help="with --head-motion: the share of the head row's range a GT turns the head by (0: none)")
     ap.add_argument("--start", choices=("neutral", "encoder"), default="neutral",
                     help="where fits start: neutral, or the rig's start encoder (rigfit prepare; trained if absent)")
     ap.add_argument("--method-options", type=json.loads, default={},

@@ -14,7 +14,8 @@ clean, degraded, warped; a variant: the medium-size region GTs and the neutral f
 the fits of bench/fit.py (one embedded pool) with the rig's default method (`flow` when the registration's rig
 model is exact or approximate, else `approximator`) and the `neutral` pseudo-method, from the neutral pose, with the default
 budget of bench/fit.py; head motion on, as `rigfit fit`'s defaults (`--no-head-motion`: the face alone, as a rig
-without a head row is fitted; use a separate --out). Rows go to --out (JSONL, resumable,
+without a head row is fitted; `--head-amount 0`: GTs of the face alone, fitted with the head row; use a separate
+--out). Rows go to --out (JSONL, resumable,
 bench/fit.py's format; rig names are `rig/variant`). The table: rig x variant x kind: frames, ratio2d mean and
 worst, the share of frames worse than neutral (ratio2d > 1), the mean ratio2d of the medium region GTs (what
 base and variants share), the drift of the neutral frame (mean px at face vertices: what a fit adds to a frame
@@ -174,6 +175,9 @@ def main(argv=None) -> int:
     ap.add_argument("--view", default=None, help="bench/fit.py --view for every fit (use a separate --out)")
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-head-motion", action="store_true", help="GTs and fits without head motion (the face alone)")
+    ap.add_argument("--head-amount", type=float, default=None,
+                    help="the share of the head row's range a GT turns the head by (bench/fit.py; 0: GTs of the face "
+                         "alone, fitted with the head row as rigfit fit's defaults do)")
     a = ap.parse_args(argv)
     if a.renderer:
         targets.REGISTER_ARGS[:] = ["--renderer", a.renderer]
@@ -211,6 +215,8 @@ def main(argv=None) -> int:
                 argv_fit += ["--expressions", expressions]
             if a.method_options:
                 argv_fit += ["--method-options", a.method_options]
+            if a.head_amount is not None:
+                argv_fit += ["--head-amount", str(a.head_amount)]
             if a.view:
                 argv_fit += ["--view", a.view]
             if a.quick:

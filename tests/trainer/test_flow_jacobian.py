@@ -42,15 +42,17 @@ def u_of(x):
     return u
 
 
-def test_off_measures_every_call_and_matches_the_derivative():
+def test_off_measures_every_new_point_and_matches_the_derivative():
     s, cache = FakeSetup(), JacobianCache()
     idx = np.arange(0, 50, 2)
     u = u_of([0.2, 0.4, 0.6, 0.8])
-    for _ in range(2):
-        keep, q, jq = cache.get(s, u, idx, None, 1e-4, 1e-6, 0.0)
-        assert keep.all() and np.allclose(jq, s.exact_jac(u, idx), atol=1e-3)
-        assert np.allclose(q, s.pixels(u[None], idx)[0])
-    assert s.calls == 2 + 2  # one batch per call (+ the check's own evaluations)
+    for v in (u, u, u_of([0.2, 0.4, 0.6, 0.81])):
+        keep, q, jq = cache.get(s, v, idx, None, 1e-4, 1e-6, 0.0)
+        assert keep.all() and np.allclose(jq, s.exact_jac(v, idx), atol=1e-3)
+        assert np.allclose(q, s.pixels(v[None], idx)[0])
+    # one batch per new (u, rows) (+ the check's own evaluations): the second call at u (a solve made again
+    # at the same point) reuses the first's
+    assert s.calls == 2 + 3
 
 
 def test_on_reuses_rows_within_tol_and_measures_afresh_beyond():

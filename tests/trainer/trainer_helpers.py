@@ -60,8 +60,8 @@ def jaw_open_scene(folder: Path):
 
 
 @contextlib.contextmanager
-def neutral_scene(folder: Path):
-    """(registration, space with the head row, render, the neutral render, drift(u) -> (N,) px that u moves the
+def neutral_scene(folder: Path, head: bool = True):
+    """(registration, space with the head row (`head`; False: none), render, the neutral render, drift(u) -> (N,) px that u moves the
     face's solve points and the head's rigid points from neutral) through an embedded pool of 2 workers that
     lives as long as the context: what a fit of a damaged neutral frame must leave at rest."""
     from rigfit_trainer.local_pool import LocalPool
@@ -70,7 +70,7 @@ def neutral_scene(folder: Path):
     from rigfit_trainer.params import head_row
 
     reg = Registration.load(folder)
-    space = ControlSpace(reg, head=head_row(reg, folder))
+    space = ControlSpace(reg, head=head_row(reg, folder) if head else None)
     with LocalPool(workers=2) as local, local.client(timeout_s=60) as pool:
         rig = pool.add_rig(folder)
 

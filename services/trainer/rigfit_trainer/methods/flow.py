@@ -36,24 +36,24 @@ grade), and every view is clipped where the grade clipped it. Each pass:
 
 `self.similarity` holds the S of the best fit (not exported). With a head row (params.HeadRow: job option head_motion,
 on by default) the head bone's rotation and location are parameters like the others, and the rigid vertices join the
-face vertices in the solve, where their flow constrains the head (face, rigid vertices and face height are found from
-the facial controls alone). S then stands for what the head cannot explain, the deepfake's camera or crop moving the
-whole frame: measured from the STATIC vertices (neither the face nor the head moves them: shoulders, collar) when at
-least 20 are visible (a shift alone where they agree on one and a scale or rotation lowers their robust cost by less
-than half: flow_frame.anchor_fit), else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the
-no-head joint case, so the head moves first). Without static vertices a shift of the whole frame (most solve points'
-flow agreeing on one shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's (Method._frame):
-S starts there and its prior pulls toward it; when the first flow of a cold start measured it, its shift is held (a
-bust's head and the frame's shift explain its flow alike, and the data cannot split them; its scale and rotation stay
-free). When the first flow follows less than `prealign` of the visible solve points (a motion too large for it, such
-as a turned and moved head), a second descent starts from the start's image aligned onto the target (ECC, translation
-and rotation: flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the fit's
-S (or under the S a descent's first flow measured, from the start's own image, if that is closer) is a candidate too:
-from neutral, a fit whose face change lowers the colour-blind loss of that start (imaging.affine_loss) by less than
-the fraction `keep_start` explained only noise, and the start is the fit (a fit is never worse than its start;
-`self.start_gain` holds the fraction). On a control rig's channel model `keep_start` defaults to CHANNEL_KEEP_START
-(0.15) instead of 0. Shape-key rows of the space (params.py) are parameters like any other. Setup per (reg_dir,
-camera, controls) is cached in the process. Pixel options: of a 256-pixel frame.
+face vertices in the solve, where their flow constrains the head. S then stands for what the head cannot explain, the
+deepfake's camera or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head
+moves them: shoulders, collar) when at least 20 are visible (a shift alone where they agree on one and a scale or
+rotation lowers their robust cost by less than half: flow_frame.anchor_fit), else solved jointly with a prior
+`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first); a solve whose head step
+moves no solve point by `stab_min_px` is solved again with the head and S held (flow_frame.head_is_noise). Without
+static vertices a shift of the whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`)
+is the frame's, not the head's or the face's (Method._frame): S starts there and its prior pulls toward it; when the
+first flow of a cold start measured it, its shift is held (a bust's head and the frame's shift explain its flow alike,
+and the data cannot split them; its scale and rotation stay free). When the first flow follows less than `prealign` of
+the visible solve points (a motion too large for it, such as a turned and moved head), a second descent starts from
+the start's image aligned onto the target (ECC, translation and rotation: flow_setup.align_rigid); the better of the
+two by pixel loss is the fit. Last, the start under the fit's S (or under the S a descent's first flow measured, from
+the start's own image, if that is closer) is a candidate too: from neutral, a fit whose face change lowers the
+colour-blind loss of that start (imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and
+the start is the fit (a fit is never worse than its start; `self.start_gain` holds the fraction). On a control rig's
+channel model `keep_start` defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows (params.py) are
+parameters like any other. Setups are cached per (reg_dir, camera, controls).
 
 Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
@@ -71,7 +71,7 @@ from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_
                                                 huber, onto, refine_shift, sample_field, setup_for,
                                                 similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
-from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, stabilise
+from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, head_is_noise, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
@@ -162,7 +162,8 @@ class Method:
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
-               hold_shift: bool = False, iters: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+               hold_shift: bool = False, iters: int | None = None, hold_head: bool = False
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
         (`hold_shift`: its shift held at `sim`'s, its scale and rotation free). The residuals and the costs that
@@ -181,6 +182,8 @@ class Method:
         if sim_on and hold_shift:  # the frame's measured shift: held where it is (scale and rotation stay free)
             lam_sim[:2], sim_ref[:2] = 1e12, sim[:2]
         reg = np.concatenate([np.full(d, lam), lam_sim])
+        if hold_head:  # the head row held where it is (flow_frame.head_is_noise)
+            reg[:d][np.argwhere(free)[:, 0] == s.space.head_row] = 1e12
         # the rig-model pixels q at u (before the similarity), their Jacobian (n, 2, D) (flow_jacobian)
         keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
         idx, goal, mats = idx[keep], goal[keep], mats[keep]
@@ -291,19 +294,17 @@ class Method:
         return tracker.result(why)
 
     def _keep_start_fraction(self, s: FlowSetup) -> float:
-        """`keep_start` as given; not given: 0 on the exact LBS model, CHANNEL_KEEP_START on a control rig's
-        channel model (its many redundant controls explain a damaged frame's noise: docs/control_rigs.md)."""
+        """`keep_start` as given, else 0 on the LBS model and CHANNEL_KEEP_START on a channel model."""
         if "keep_start" in self.given.model_fields_set or getattr(s, "kind", "lbs") == "lbs":
             return float(self.options.keep_start)
         return CHANNEL_KEEP_START
 
     def _keep_start(self, s: FlowSetup, tracker: Tracker, target: np.ndarray, goal: np.ndarray, u0: np.ndarray,
                     start_img: list, warm: bool) -> None:
-        """A face change must explain the frame better than the start pose under the fit's similarity (the
-        frame's shift and scale alone), or under the similarity a descent's first flow measured, does (from a
-        cold start, each also with the sub-pixel rest of the frame's shift: flow_setup.refine_shift). From neutral,
-        a fit that lowers the colour-blind loss (imaging.affine_loss) of that start by less than the fraction
-        `keep_start` is noise: the start is the fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
+        """The start pose under the fit's similarity or a descent's first flow's (from a cold start each also with
+        the sub-pixel rest of the frame's shift: flow_setup.refine_shift) against the fit: from neutral, a fit that
+        lowers that start's colour-blind loss (imaging.affine_loss) by less than the fraction `keep_start` is
+        noise, and the start is the fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
@@ -324,10 +325,8 @@ class Method:
             tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
 
     def _frame(self, frame: np.ndarray | None, sim: np.ndarray) -> np.ndarray | None:
-        """The frame similarity of a rig with a head row and no static anchors in view, a bust (a shift; once
-        measured it stays): where the solve points' flow agrees on one shift of at least `stab_min_px`
-        (flow_frame.frame_shift). A bust's head and the frame's shift explain its flow alike, and the data
-        cannot split them. (With static anchors in view their S stands: docs/fitting.md.)"""
+        """A bust's frame similarity (a head row, no static anchors in view; once measured it stays): the shift
+        the solve points' flow agrees on, if at least `stab_min_px` (flow_frame.frame_shift)."""
         if frame is not None:
             return frame
         t = frame_shift(self._flow, self.options, float(self.options.stab_min_px))
@@ -335,17 +334,14 @@ class Method:
 
     def _descend(self, s: FlowSetup, target: np.ndarray, tracker: Tracker, view_of, u0: np.ndarray,
                  sim0: np.ndarray, min_gain: float, align: bool, hold: bool) -> tuple[str, np.ndarray | None]:
-        """Passes of flow + solve + render from (u0, sim0) (module docstring, steps 1-5). Returns why it stopped
-        and, when `align` and the first flow followed less than `prealign` of the visible solve points, the
-        similarity that aligns the start's image onto the target (flow_setup.align_rigid), for a second descent.
-        `hold`: a bust's frame shift, when the first flow measured it, is held in the solve (the first descent
-        of a cold start; a video's frames start at S = 0 from the last fit, and there a shift of the face is
-        more likely the head's; later flows agree on a shift when the head has turned back and still has to
-        move: a head motion's GT lost 30% to a held shift)."""
+        """Passes of flow + solve + render from (u0, sim0) (module docstring, steps 1-5) -> (why it stopped, and
+        when `align` and the first flow followed less than `prealign` of the visible solve points, the ECC
+        similarity of the start's image onto the target for a second descent). `hold`: a bust's frame shift,
+        when the first flow measured it, is held in the solve (a cold start's first descent; in a video a
+        shift of the face is more likely the head's: a head motion's GT lost 30% to a held shift)."""
         o, space = self.options, s.space
         cur, cur_sim = u0, sim0
-        frame, held = None, False  # the similarity of a whole-frame shift, once measured; is its shift held
-        aligned = None
+        frame, held, aligned = None, False, None  # a whole-frame shift's similarity once measured; is it held
         cur_view, cur_loss = view_of(cur, cur_sim)
         pending = None  # a candidate to render (backtrack) instead of solving
         for k in range(int(o.passes)):
@@ -372,11 +368,13 @@ class Method:
                         stab = np.concatenate([frame[:2], cur_sim[2:]])
                 if k == 0:
                     self._frame_sims.append(np.array(stab, copy=True))
-                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, fixed_sim=rigid is not None,
-                                           sim0=frame, hold_shift=held, iters=1 if k == 0 else None)
-                moved = max(np.abs(new - cur)[space.free].max(initial=0.0),
-                            np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px,
-                            np.abs(new_sim[2:] - cur_sim[2:]).max())
+                args = dict(fixed_sim=rigid is not None, sim0=frame, hold_shift=held, iters=1 if k == 0 else None)
+                new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, **args)
+                if s.has_head and head_is_noise(s, cur, new, s.solve_rows(o.face_tol), float(o.stab_min_px)):
+                    new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
+                                               **{**args, "fixed_sim": True})  # the head and S held
+                moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
+                            np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px)
                 if moved < o.min_step:
                     return "converged", aligned
             else:

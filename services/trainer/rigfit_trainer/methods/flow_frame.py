@@ -1,6 +1,6 @@
 """The frame's own motion in method flow: a 2D similarity S = (tx, ty, a, b) of the whole image measured from
-anchor vertices no facial control moves (`anchor_fit`, `stabilise`), and a shift of the whole frame read off
-the solve points' flow (`frame_shift`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
+anchor vertices no facial control moves (`anchor_fit`, `stabilise`), a shift of the whole frame read off
+the solve points' flow (`frame_shift`), and a head step too small to be the head's (`head_is_noise`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
 """
 
 from __future__ import annotations
@@ -20,6 +20,18 @@ def frame_shift(f: np.ndarray, o: FlowOptions, min_px: float) -> np.ndarray | No
     t = np.median(f, axis=0)
     agree = float(np.mean(np.linalg.norm(f - t, axis=1) <= o.frame_tol))
     return t if agree >= o.frame_agree and np.linalg.norm(t) >= min_px else None
+
+
+def head_is_noise(s: FlowSetup, cur: np.ndarray, new: np.ndarray, rows: np.ndarray, min_px: float) -> bool:
+    """True when the step cur -> new changes the head row and that change alone moves none of the vertex `rows`
+    by `min_px` (the rule `stabilise` applies to the similarity): on a sharp frame a head moved by a fraction of
+    a pixel costs more pixel loss than the face change beside it explains (docs/fitting.md)."""
+    held = new.copy()
+    held[s.space.head_row] = cur[s.space.head_row]
+    if np.array_equal(held, new):
+        return False
+    p = s.pixels(np.stack([new, held]), rows)
+    return float(np.linalg.norm(p[0] - p[1], axis=1).max()) < min_px
 
 
 SHIFT_GAIN = 0.5  # the share by which a whole similarity must lower the anchors' robust cost below a shift's

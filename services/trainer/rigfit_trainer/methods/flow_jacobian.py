@@ -3,15 +3,15 @@
     cache = JacobianCache()
     keep, q, jq = cache.get(s, u, idx, q_u, face_tol, fd_step, tol)   # the points kept, their pixels, d pixels / d u
 
-`idx` indexes the setup's solve rows (FlowSetup.solve_rows). With `tol` 0 every call differentiates afresh
-at u: one batch of D + 1 rig-model evaluations (one-sided finite differences into the [0, 1] box, step
-`fd_step`). With `tol` > 0 the Jacobian rows measured since the pose was last within `tol` (max over the free
-axes of |u - u_measured|) are kept, per solve row, and the pixels are the caller's exact ones at u (`q_u`,
-the correspondences' own rig-model evaluation): a solve point without a kept row is left out of the solve
-while they are at most MISSING of them; more, and the Jacobian is measured afresh at u. The cache is per method
-instance (one fit at a time) and keyed by the setup. `stable_subsample` picks at most k of the valid solve
-rows by a fixed rank (bit-reversed row order: spread over the rows like an even subsample) so that passes
-whose valid sets differ a little pick mostly the same rows, the ones the cache holds.
+`idx` indexes the setup's solve rows (FlowSetup.solve_rows). With `tol` 0 every call differentiates afresh at u (a
+second call at the same u and rows, a solve made again, reuses the last): one batch of D + 1 rig-model evaluations
+(one-sided finite differences into the [0, 1] box, step `fd_step`). With `tol` > 0 the Jacobian rows measured since
+the pose was last within `tol` (max over the free axes of |u - u_measured|) are kept, per solve row, and the pixels
+are the caller's exact ones at u (`q_u`, the correspondences' own rig-model evaluation): a solve point without a
+kept row is left out of the solve while they are at most MISSING of them; more, and the Jacobian is measured afresh
+at u. The cache is per method instance (one fit at a time) and keyed by the setup. `stable_subsample` picks at most
+k of the valid solve rows by a fixed rank (bit-reversed row order: spread over the rows like an even subsample) so
+that passes whose valid sets differ a little pick mostly the same rows, the ones the cache holds.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ class JacobianCache:
 
     def __init__(self):
         self.key, self.x_at, self.jq, self.have = None, None, None, None
+        self._last = None  # (setup id, u, vertex rows, pixels, Jacobian): a second solve at the same point
 
     def get(self, s, u: np.ndarray, idx: np.ndarray, q: np.ndarray, face_tol: float, fd_step: float,
             tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -51,7 +52,11 @@ class JacobianCache:
         verts = rows[idx]
         with timed("jacobian"):
             if tol <= 0:
-                return np.ones(len(idx), bool), *finite_differences(s, u, verts, fd_step)
+                last = self._last
+                if last is None or last[0] != id(s) or not (np.array_equal(last[1], u) and
+                                                            np.array_equal(last[2], verts)):
+                    last = self._last = (id(s), u.copy(), verts.copy(), *finite_differences(s, u, verts, fd_step))
+                return np.ones(len(idx), bool), last[3], last[4]
             x = u[s.space.free].astype(np.float64)
             key = (id(s), len(rows), len(x))
             fresh = self.key != key or np.abs(x - self.x_at).max(initial=0.0) > tol
