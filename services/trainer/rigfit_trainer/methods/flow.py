@@ -40,8 +40,8 @@ face vertices in the solve, where their flow constrains the head. S then stands 
 deepfake's camera or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head
 moves them: shoulders, collar) when at least 20 are visible (a shift alone where they agree on one and a scale or
 rotation lowers their robust cost by less than half: flow_frame.anchor_fit), else solved jointly with a prior
-`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first); a solve whose head step
-moves no solve point by `stab_min_px` is solved again with the head and S held (flow_frame.head_is_noise). Without
+`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first); from a cold start, a solve
+whose head step moves no solve point by `stab_min_px` is solved again with the head and S held (head_is_noise). Without
 static vertices a shift of the whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`)
 is the frame's, not the head's or the face's (Method._frame): S starts there and its prior pulls toward it; when the
 first flow of a cold start measured it, its shift is held (a bust's head and the frame's shift explain its flow alike,
@@ -89,7 +89,7 @@ class Method:
         self.given = FlowOptions.parse(options)  # pixel lengths of a 256-pixel frame (flow_options)
         self.options = self.given  # what a fit uses: `given` at the registration's resolution
         self.ctx = ctx
-        self._jac, self._rank, self._reuse = JacobianCache(), None, 0.0
+        self._jac, self._rank, self._reuse, self._warm = JacobianCache(), None, 0.0, False
         self._bounds = np.array([[0.0] * 3, [255.0] * 3])  # what views are clamped to (imaging.match_colour)
         self._start_flow = None  # (view, target, its gray, flows) the fit measured before the first pass
 
@@ -255,6 +255,7 @@ class Method:
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
         min_gain = max(float(o.min_gain), float(o.warm_min_gain) if warm else 0.0)
         self._reuse = float(o.jac_reuse) if warm else 0.0  # a cold start keeps a fresh Jacobian each pass
+        self._warm = warm
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
@@ -370,7 +371,8 @@ class Method:
                     self._frame_sims.append(np.array(stab, copy=True))
                 args = dict(fixed_sim=rigid is not None, sim0=frame, hold_shift=held, iters=1 if k == 0 else None)
                 new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, **args)
-                if s.has_head and head_is_noise(s, cur, new, s.solve_rows(o.face_tol), float(o.stab_min_px)):
+                if s.has_head and not self._warm and head_is_noise(s, cur, new, s.solve_rows(o.face_tol),
+                                                                   float(o.stab_min_px)):
                     new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
                                                **{**args, "fixed_sim": True})  # the head and S held
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
