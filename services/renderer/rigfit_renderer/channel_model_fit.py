@@ -217,15 +217,18 @@ def fit_and_check(folder, reg: Registration, support: dict[str, np.ndarray] | No
     kind = min(results, key=lambda k: (float(results[k][1].mean()) if results[k][1].size else 0.0, order.index(k)))
     m, errs = results[kind]
     if m is not None:
-        control = ((getattr(reg, "model_extra", None) or {}).get("control_rig") or {}).get("head_control")
-        if control:
-            _add_head(m, reg, control, poser, held, meshes, face)
+        rig = (getattr(reg, "model_extra", None) or {}).get("control_rig") or {}
+        if rig.get("head_control"):
+            try:
+                _add_head(m, rig["head_control"], poser, held, meshes, face)
+            except Exception as e:  # noqa: BLE001 - the face's model stands without the head: never lose it
+                log.warning("head control %s left out of the channel model: %s", rig["head_control"]["name"], e)
+                rig.pop("head_control")
         m.save(folder)
     return kind, _held_out(errs, face), time.perf_counter() - t0
 
 
-def _add_head(m: ChannelModel, reg: Registration, control: dict, poser: "_Poser", held: list, meshes: list[str],
-              face: float) -> None:
+def _add_head(m: ChannelModel, control: dict, poser: "_Poser", held: list, meshes: list[str], face: float) -> None:
     """The head control's follow weights in the channel model (head_follow.py); its held-out error in the
     registration's `control_rig.head_control` (max_face / mean_face: of the face height)."""
     from .head_follow import measure
