@@ -133,10 +133,22 @@ class ChannelModel:
         out = self.neutral.copy()
         out[self.rows] += self.linear.astype(np.float64) @ d + self.quadratic.astype(np.float64) @ (d * d)
         if head_rotation is not None and self.has_head:
-            pivot = np.asarray(self.head_matrix, np.float64)[:3, 3]
-            turn = (out - pivot) @ (np.asarray(head_rotation, np.float64) - np.eye(3)).T
-            out += self.head_follow.astype(np.float64)[:, None] * turn
+            out = turn_about(out, head_rotation, np.asarray(self.head_matrix, np.float64)[:3, 3], self.head_follow)
         return out
+
+
+def rotation_part(matrix: np.ndarray) -> np.ndarray:
+    """(3, 3) the rotation of a (4, 4) or (3, 3) matrix: its columns with their scale removed."""
+    r = np.asarray(matrix, np.float64)[:3, :3]
+    return r / np.maximum(np.linalg.norm(r, axis=0), 1e-12)
+
+
+def turn_about(pos: np.ndarray, rotation: np.ndarray, pivot: np.ndarray, follow) -> np.ndarray:
+    """pos (V, 3) turned by the world `rotation` (3, 3) about `pivot`, each row by its share `follow` ((V,) or
+    one number): pos + follow * (R - I) (pos - pivot), the head control's turn of the module docstring."""
+    pos = np.asarray(pos, np.float64)
+    share = np.asarray(follow, np.float64).reshape(-1, 1)
+    return pos + share * ((pos - pivot) @ (np.asarray(rotation, np.float64) - np.eye(3)).T)
 
 
 def fit_axis(v0: np.ndarray, samples: list[tuple[float, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:

@@ -19,6 +19,8 @@ import bpy
 import mathutils
 import numpy as np
 
+from rigfit_proto.channel_model import rotation_part, turn_about
+
 from .rigdata import evaluated_positions
 
 SAMPLE_DEG = 20.0
@@ -40,8 +42,7 @@ class HeadFollow:
 def world_turn(matrix: np.ndarray, euler_deg) -> np.ndarray:
     """(3, 3) the world rotation of turning a bone whose world matrix is `matrix` by Euler XYZ degrees in its own
     axes (what q_neutral * q(euler) does to its matrix_basis): Rot Rd Rot^T, Rot the matrix's rotation part."""
-    rot = np.asarray(matrix, np.float64)[:3, :3]
-    rot = rot / np.maximum(np.linalg.norm(rot, axis=0), 1e-12)
+    rot = rotation_part(matrix)
     rd = np.array(mathutils.Euler(np.radians(np.asarray(euler_deg, np.float64)), "XYZ").to_matrix())
     return rot @ rd @ rot.T
 
@@ -68,7 +69,7 @@ def measure(arm: bpy.types.Object, name: str, meshes: list[str], v0: np.ndarray,
         for euler in SAMPLES:
             turn(euler)
             moved = evaluated_positions(meshes) - v0
-            rigid = (v0 - pivot) @ (world_turn(matrix, euler) - np.eye(3)).T
+            rigid = turn_about(v0, world_turn(matrix, euler), pivot, 1.0) - v0
             num += np.einsum("vi,vi->v", moved, rigid)
             den += np.einsum("vi,vi->v", rigid, rigid)
         follow = np.clip(np.where(den > 1e-18, num / np.maximum(den, 1e-18), 0.0), 0.0, 1.0).astype(np.float32)
@@ -79,7 +80,7 @@ def measure(arm: bpy.types.Object, name: str, meshes: list[str], v0: np.ndarray,
             pose()
             turn(euler)
             truth = evaluated_positions(meshes)
-            pred = face + follow[:, None] * ((face - pivot) @ (world_turn(matrix, euler) - np.eye(3)).T)
+            pred = turn_about(face, world_turn(matrix, euler), pivot, follow)
             moving = np.linalg.norm(truth - v0, axis=1) > 1e-9
             errs.append(np.linalg.norm(pred - truth, axis=1)[moving])
     finally:

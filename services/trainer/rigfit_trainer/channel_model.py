@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rigfit_proto.channel_model import ChannelModel
+from rigfit_proto.channel_model import ChannelModel, rotation_part
 
 from .params import ControlSpace
 from .rig_model import TorchRigModel, euler_xyz_to_quat, quat_to_matrix
@@ -61,8 +61,7 @@ class TorchChannelModel(torch.nn.Module):
         if self.head is not None:
             m = np.asarray(model.head_matrix, np.float64)
             self.register_buffer("pivot", t(m[:3, 3]), persistent=False)
-            self.register_buffer("frame", t(m[:3, :3] / np.maximum(np.linalg.norm(m[:3, :3], axis=0), 1e-12)),
-                                 persistent=False)
+            self.register_buffer("frame", t(rotation_part(m)), persistent=False)
             self.register_buffer("follow", t(model.head_follow), persistent=False)
 
     def _turn(self, u: torch.Tensor, pos: torch.Tensor, sel) -> torch.Tensor:
