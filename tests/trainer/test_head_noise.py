@@ -53,13 +53,17 @@ def test_a_smile_without_head_motion_is_fitted_with_the_head_row(registered, mon
         at_gt = s.pixels(gt[None], rows)[0]
         away = np.linalg.norm(s.pixels(space.neutral()[None], rows)[0] - at_gt, axis=1).mean()
 
-        def ratio() -> float:
-            u = build_method("flow", {}, RegContext.load(folder, reg)).fit(target, space, render, Budget(renders=60)).u
+        def ratio(options: dict) -> float:
+            method = build_method("flow", options, RegContext.load(folder, reg))
+            u = method.fit(target, space, render, Budget(renders=60)).u
             return float(np.linalg.norm(s.pixels(u[None], rows)[0] - at_gt, axis=1).mean() / away)
 
         print("GT moves the face rows by", round(float(away), 3), "px on average")
-        now = ratio()
+        now = ratio({})  # with the head rule and the rule for quiet rows (test_quiet_rows.py), the head among them
+        alone = ratio({"control_min_px": 0})
         monkeypatch.setattr(flow, "head_is_noise", lambda *a: False)
-        before = ratio()
-        print(f"smile without head motion: ratio {before:.3f} without the rule, {now:.3f} with it")
-        assert now < 0.6 and now < before - 0.2, (now, before)
+        before = ratio({"control_min_px": 0})
+        print(f"smile without head motion: ratio {before:.3f} without the rule, {alone:.3f} with it, {now:.3f} with "
+              "the quiet rows too")
+        assert alone < 0.6 and alone < before - 0.2, (alone, before)
+        assert now <= alone + 0.02, (now, alone)

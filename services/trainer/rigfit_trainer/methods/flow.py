@@ -34,26 +34,28 @@ grade), and every view is clipped where the grade clipped it. Each pass:
    most `passes` solves, until the budget ends, a solve moves nothing by more than `min_step`, or an accepted
    pass lowers the pixel loss by less than `min_gain` (0) / `warm_min_gain` (a warm start) ("converged").
 
-`self.similarity` holds the S of the best fit (not exported). With a head row (params.HeadRow: job option head_motion,
-on by default) the head bone's rotation and location are parameters like the others, and the rigid vertices join the
-face vertices in the solve, where their flow constrains the head. S then stands for what the head cannot explain, the
-deepfake's camera or crop moving the whole frame: measured from the STATIC vertices (neither the face nor the head
-moves them: shoulders, collar) when at least 20 are visible (a shift alone where they agree on one and a scale or
-rotation lowers their robust cost by less than half: flow_frame.anchor_fit), else solved jointly with a prior
-`head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves first); from a cold start, a solve
-whose head step moves no solve point by `stab_min_px` is solved again with the head and S held (head_is_noise). Without
-static vertices a shift of the whole frame (most solve points' flow agreeing on one shift: `frame_agree`, `frame_tol`)
-is the frame's, not the head's or the face's (Method._frame): S starts there and its prior pulls toward it; when the
-first flow of a cold start measured it, its shift is held (a bust's head and the frame's shift explain its flow alike,
-and the data cannot split them; its scale and rotation stay free). When the first flow follows less than `prealign` of
-the visible solve points (a motion too large for it, such as a turned and moved head), a second descent starts from
-the start's image aligned onto the target (ECC, translation and rotation: flow_setup.align_rigid); the better of the
-two by pixel loss is the fit. Last, the start under the fit's S (or under the S a descent's first flow measured, from
-the start's own image, if that is closer) is a candidate too: from neutral, a fit whose face change lowers the
-colour-blind loss of that start (imaging.affine_loss) by less than the fraction `keep_start` explained only noise, and
-the start is the fit (a fit is never worse than its start; `self.start_gain` holds the fraction). On a control rig's
-channel model `keep_start` defaults to CHANNEL_KEEP_START (0.15) instead of 0. Shape-key rows (params.py) are
-parameters like any other. Setups are cached per (reg_dir, camera, controls).
+`self.similarity` holds the S of the best fit. With a head row (params.HeadRow: job option head_motion, on by default)
+the head bone's rotation and location are parameters like the others; the rigid vertices join the solve. S then stands
+for what the head cannot explain, the deepfake's camera or crop moving the whole frame: measured from the STATIC
+vertices (neither the face nor the head moves them: shoulders, collar) when at least 20 are visible (a shift alone
+where they agree on one and a scale or rotation lowers their robust cost by less than half: flow_frame.anchor_fit),
+else solved jointly with a prior `head_sim_prior` per px^2 (30x the prior of the no-head joint case, so the head moves
+first); from a cold start, a solve whose head step moves no solve point by `stab_min_px` is solved again with the head
+and S held (head_is_noise). Without static vertices a shift of the whole frame (most solve points' flow agreeing on one
+shift: `frame_agree`, `frame_tol`) is the frame's, not the head's or the face's (Method._frame): S starts there and its
+prior pulls toward it; when the first flow of a cold start measured it, its shift is held (a bust's head and the
+frame's shift explain its flow alike, and the data cannot split them; its scale and rotation stay free). When the first
+flow follows less than `prealign` of the visible solve points (a motion too large for it, such as a turned and moved
+head), a second descent starts from the start's image aligned onto the target (ECC, translation and rotation:
+flow_setup.align_rigid); the better of the two by pixel loss is the fit. Last, the start under the fit's S (or under
+the S a descent's first flow measured, from the start's own image, if that is closer) is a candidate too: from neutral,
+a fit whose face change lowers the colour-blind loss of that start (imaging.affine_loss) by less than the fraction
+`keep_start` explained only noise, and the start is the fit (a fit is never worse than its start; `self.start_gain`
+holds the fraction; flow_start). On a control rig's channel model `keep_start` defaults to CHANNEL_KEEP_START (0.15)
+instead of 0. From a cold start, a row (a control, a shape key, the head) whose whole move from the start shifts no
+solve point by `control_min_px` explains noise: it is held at the start and the rest solved again
+(flow_frame.hold_quiet). Shape-key rows (params.py) are parameters like any other. Setups are cached per (reg_dir,
+camera, controls).
 
 Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
@@ -65,14 +67,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rigfit_trainer.imaging import affine_loss, clamp, match_colour, pixel_loss, prepare
+from rigfit_trainer.imaging import clamp, match_colour, pixel_loss, prepare
 from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext, RenderFn, Tracker, start_point
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dense_flow,
-                                                huber, onto, refine_shift, sample_field, setup_for,
-                                                similarity_jacobian, visible)
+                                                huber, onto, sample_field, setup_for, similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
-from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, head_is_noise, stabilise
+from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, head_is_noise, hold_quiet, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
+from rigfit_trainer.methods.flow_start import start_candidate
 from rigfit_trainer.params import ControlSpace
 from rigfit_trainer.timing import count, timed
 
@@ -162,11 +164,12 @@ class Method:
 
     def _solve(self, s: FlowSetup, u: np.ndarray, sim: np.ndarray, u0: np.ndarray, idx: np.ndarray,
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
-               hold_shift: bool = False, iters: int | None = None, hold_head: bool = False
-               ) -> tuple[np.ndarray, np.ndarray]:
+               hold_shift: bool = False, iters: int | None = None, hold_head: bool = False,
+               hold: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
         """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
         prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
-        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free). The residuals and the costs that
+        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free; `hold`: control rows held at u0's
+        values; `hold_head`: the head row held at u's). The residuals and the costs that
         accept a step come from the rig model itself at each iterate; its Jacobian is measured once at u (one
         batch per pass) and kept for the pass; `iters` (`lm_iters`) at most. Returns (new u, new similarity)."""
         o = self.options
@@ -184,12 +187,15 @@ class Method:
         reg = np.concatenate([np.full(d, lam), lam_sim])
         if hold_head:  # the head row held where it is (flow_frame.head_is_noise)
             reg[:d][np.argwhere(free)[:, 0] == s.space.head_row] = 1e12
+        held = np.isin(np.argwhere(free)[:, 0], hold)  # rows held at the start (flow_frame.quiet_rows)
+        reg[:d][held] = 1e12
         # the rig-model pixels q at u (before the similarity), their Jacobian (n, 2, D) (flow_jacobian)
         keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
         idx, goal, mats = idx[keep], goal[keep], mats[keep]
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
         verts, exact = s.solve_rows(o.face_tol)[idx], {x.tobytes(): q}
+        x = np.where(held, x0, x)
 
         def rig_pixels(xv):  # (n, 2) the rig model's own pixels at xv (not linearised), each point evaluated once
             if (key := xv.tobytes()) not in exact:
@@ -302,28 +308,18 @@ class Method:
 
     def _keep_start(self, s: FlowSetup, tracker: Tracker, target: np.ndarray, goal: np.ndarray, u0: np.ndarray,
                     start_img: list, warm: bool) -> None:
-        """The start pose under the fit's similarity or a descent's first flow's (from a cold start each also with
-        the sub-pixel rest of the frame's shift: flow_setup.refine_shift) against the fit: from neutral, a fit that
-        lowers that start's colour-blind loss (imaging.affine_loss) by less than the fraction `keep_start` is
-        noise, and the start is the fit (`self.start_gain`: the fraction; None when nothing was fitted)."""
+        """The start against the fit (flow_start.start_candidate): from neutral, a fit that lowers the start's
+        colour-blind loss by less than the fraction `keep_start` is noise, and the start is the fit
+        (`self.start_gain`: the fraction; None when nothing was fitted)."""
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
-        # the start under the fit's S or a descent's first flow's (of the start's own image), whichever is closer
         sims = [self.similarity, *self._frame_sims]
-        warped = [s.warp(start_img[0], sim) for sim in sims]
-        if not warm:  # each also with the sub-pixel rest of the frame's shift
-            rests = [x + d for x, w in zip(sims, warped)
-                     if (d := refine_shift(s, w, target, self.options.blur)) is not None]
-            sims, warped = sims + rests, warped + [s.warp(start_img[0], x) for x in rests]
-        views = [prepare(clamp(w, self._bounds)) for w in warped]
-        losses = [affine_loss(v, goal) for v in views]
-        pick = int(np.argmin(losses))
-        start, best = losses[pick], affine_loss(prepare(clamp(tracker.best_image, self._bounds)), goal)
-        self.start_gain = float((start - best) / max(start, 1e-12))
+        self.start_gain, sim, image, view = start_candidate(s, start_img[0], tracker.best_image, target, goal, sims,
+                                                            self._bounds, float(self.options.blur), warm)
         if not warm and self.start_gain < self._keep_start_fraction(s):
-            tracker.best_u, tracker.best_image = np.array(u0, copy=True), warped[pick]
-            tracker.best_loss, self.similarity = pixel_loss(views[pick], goal), sims[pick]
+            tracker.best_u, tracker.best_image = np.array(u0, copy=True), image
+            tracker.best_loss, self.similarity = pixel_loss(view, goal), sim
 
     def _frame(self, frame: np.ndarray | None, sim: np.ndarray) -> np.ndarray | None:
         """A bust's frame similarity (a head row, no static anchors in view; once measured it stays): the shift
@@ -375,6 +371,10 @@ class Method:
                                                                    float(o.stab_min_px)):
                     new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
                                                **{**args, "fixed_sim": True})  # the head and S held
+                if not self._warm and o.control_min_px > 0:  # rows moved by less than it: held at the start
+                    new, new_sim = hold_quiet(s, u0, (new, new_sim), s.solve_rows(o.face_tol), float(o.control_min_px),
+                                              lambda held: self._solve(s, cur, stab, u0, idx, goal_px, mats, hold=held,
+                                                                       **args))
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px)
                 if moved < o.min_step:

@@ -1,9 +1,12 @@
 """The frame's own motion in method flow: a 2D similarity S = (tx, ty, a, b) of the whole image measured from
 anchor vertices no facial control moves (`anchor_fit`, `stabilise`), a shift of the whole frame read off
-the solve points' flow (`frame_shift`), and a head step too small to be the head's (`head_is_noise`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
+the solve points' flow (`frame_shift`), a head step too small to be the head's (`head_is_noise`) and controls moved
+too little to be the face's (`quiet_rows`). Why: rigfit_trainer.methods.flow's docstring and docs/fitting.md.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
@@ -32,6 +35,37 @@ def head_is_noise(s: FlowSetup, cur: np.ndarray, new: np.ndarray, rows: np.ndarr
         return False
     p = s.pixels(np.stack([new, held]), rows)
     return float(np.linalg.norm(p[0] - p[1], axis=1).max()) < min_px
+
+
+def quiet_rows(s: FlowSetup, start: np.ndarray, new: np.ndarray, rows: np.ndarray, min_px: float) -> list[int]:
+    """The rows of the space (controls, shape keys, the head) that `new` moves away from `start` and that, put
+    back alone, move none of the vertex `rows` by `min_px` (the noise rule of `stabilise` and head_is_noise):
+    the eyes turned by a degree or a lid moved by a hair all over a face add up to more error than the
+    expression beside them (docs/fitting.md)."""
+    moved = np.flatnonzero(np.abs(new - start).max(axis=1) > 1e-9)
+    if not len(moved):
+        return []
+    back = np.repeat(new[None], len(moved) + 1, axis=0)
+    back[np.arange(1, len(moved) + 1), moved] = start[moved]
+    p = s.pixels(back, rows)  # (1 + moved, n, 2)
+    shift = np.linalg.norm(p[1:] - p[:1], axis=2).max(axis=1)
+    return [int(r) for r, d in zip(moved, shift) if d < min_px]
+
+
+def hold_quiet(s: FlowSetup, start: np.ndarray, fit: tuple[np.ndarray, np.ndarray], rows: np.ndarray,
+               min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]]
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The solve's (u, similarity) `fit` made again by `solve(held rows)` with its quiet rows (quiet_rows over
+    the vertex `rows`) held at `start`, until none is left (3 solves at most): the others take up what the
+    held ones explained."""
+    held = []
+    for _ in range(3):
+        more = [r for r in quiet_rows(s, start, fit[0], rows, min_px) if r not in held]
+        if not more:
+            break
+        held += more
+        fit = solve(tuple(held))
+    return fit
 
 
 SHIFT_GAIN = 0.5  # the share by which a whole similarity must lower the anchors' robust cost below a shift's

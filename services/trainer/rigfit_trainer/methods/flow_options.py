@@ -18,7 +18,7 @@ from rigfit_trainer.methods.base import MethodOptions, WholeInt
 
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}  # cv2.DISOPTICAL_FLOW_PRESET_*
 REFERENCE_PX = 256  # the frame size (larger side) that the pixel options are given in
-PIXEL_OPTIONS = ("huber", "blur", "fb_tol", "vis_cell", "tensor_sigma", "stab_min_px", "frame_tol")
+PIXEL_OPTIONS = ("huber", "blur", "fb_tol", "vis_cell", "tensor_sigma", "stab_min_px", "frame_tol", "control_min_px")
 
 
 class FlowOptions(MethodOptions):
@@ -43,6 +43,7 @@ class FlowOptions(MethodOptions):
     aperture: float = Field(1.0, ge=0)  # structure-tensor weighting of the residual (x its median trace); 0: plain
     tensor_sigma: float = Field(2.0, ge=0)  # px: structure tensor window
     stab_min_px: float = 0.5  # px: a stabilisation that moves the face by less is noise (kept as it was)
+    control_min_px: float = Field(0.5, ge=0)  # px: from a cold start, a row moving no solve vertex by more is held
     similarity: float = 1  # > 0: solve a 2D similarity of the whole image beside the controls; 0: none
     head_sim_prior: float = Field(3e-3, ge=0)  # per px^2: the similarity's pull to 0, solved jointly with a head row
     frame_agree: float = Field(0.6, ge=0)  # share of points agreeing on one shift for it to be the frame's (0: off)
