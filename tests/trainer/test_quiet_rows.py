@@ -1,6 +1,6 @@
-"""Controls moved too little to be the face's (flow_frame.quiet_rows, flow option `control_min_px`): from a cold
-start, a row whose whole move from the start shifts no solve vertex by `control_min_px` is held at the start and
-the solve made again. A brow raise of the face alone was fitted with the eyes, lids and head moved by a fraction
+"""Controls moved too little to be the face's (flow_frame.quiet_rows, flow option `control_min_px`): a row whose
+move from neutral shifts no solve vertex by `control_min_px` is held at neutral and the solve made again, from
+a cold start and from a warm one. A brow raise of the face alone was fitted with the eyes, lids and head moved by a fraction
 of a pixel each, which over the whole face added more error than the brows' own."""
 
 from __future__ import annotations
@@ -67,3 +67,12 @@ def test_a_brow_raise_of_the_face_alone_moves_nothing_else(registered):
         print(f"brow raise, the face alone: ratio {before:.3f} without the rule, {now:.3f} with it")
         assert now < 0.5 * before, (now, before)
         assert np.abs(u[others] - space.neutral()[others]).max() < 1e-6  # nothing but the brows moved
+
+        # a warm start (a video's next frame): the brows part of the way, an eye turned by a hair
+        init = space.neutral() + 0.75 * (gt - space.neutral())
+        eye = next(i for i, n in enumerate(space.names) if n.startswith("eye"))
+        init[eye, np.flatnonzero(space.free[eye])[0]] += 0.003
+        warm = build_method("flow", {}, RegContext.load(folder, reg)).fit(target, space, render, Budget(renders=60),
+                                                                           init=init).u
+        print("warm start: the eye row", warm[eye], "neutral", space.neutral()[eye])
+        assert np.abs(warm[others] - space.neutral()[others]).max() < 1e-6  # held at neutral, not at the start

@@ -14,8 +14,9 @@ of the start's render (imaging.match_colour: a gain and an offset per channel, a
 fitted on pixel pairs that their dense flow aligns, and applied only where it explains the pairs much better than no
 grade), and every view is clipped where the grade clipped it. Each pass:
 
-1. flow: view and target in gray, blurred (`blur` sigma), normalised over the frame (mean / std); OpenCV DIS
-   dense flow both ways; a vertex whose forward-backward error exceeds `fb_tol` px (+ 5% of its motion) is dropped.
+1. flow: view and target in gray, blurred (`blur` sigma), normalised over the frame (mean / std); OpenCV DIS dense flow
+   both ways (to full resolution from a cold start: `full_flow`); a vertex whose forward-backward error exceeds
+   `fb_tol` px (+ 5% of its motion) is dropped.
 2. correspondences at VISIBLE vertices (a point z-buffer of all vertices, `vis_cell` px cells, 3x3
    neighbourhood, `vis_depth` face heights of depth tolerance): the FACE vertices (those any free axis moves
    by > `face_tol` face heights) and the RIGID ones (no control moves them: skull, neck). Aperture: each
@@ -52,10 +53,9 @@ the S a descent's first flow measured, from the start's own image, if that is cl
 a fit whose face change lowers the colour-blind loss of that start (imaging.affine_loss) by less than the fraction
 `keep_start` explained only noise, and the start is the fit (a fit is never worse than its start; `self.start_gain`
 holds the fraction; flow_start). On a control rig's channel model `keep_start` defaults to CHANNEL_KEEP_START (0.15)
-instead of 0. From a cold start, a row (a control, a shape key, the head) whose whole move from the start shifts no
-solve point by `control_min_px` explains noise: it is held at the start and the rest solved again
-(flow_frame.hold_quiet). Shape-key rows (params.py) are parameters like any other. Setups are cached per (reg_dir,
-camera, controls).
+instead of 0. A row (a control, a shape key, the head) whose move from neutral shifts no solve point by
+`control_min_px` explains noise: it is held at neutral and the rest solved again (flow_frame.hold_quiet). Shape-key
+rows (params.py) are parameters like any other. Setups are cached per (reg_dir, camera, controls).
 
 Why it is built this way (measurements, what was tried and removed): docs/fitting.md ("flow").
 """
@@ -91,7 +91,7 @@ class Method:
         self.given = FlowOptions.parse(options)  # pixel lengths of a 256-pixel frame (flow_options)
         self.options = self.given  # what a fit uses: `given` at the registration's resolution
         self.ctx = ctx
-        self._jac, self._rank, self._reuse, self._warm = JacobianCache(), None, 0.0, False
+        self._jac, self._rank, self._reuse, self._warm, self._full = JacobianCache(), None, 0.0, False, False
         self._bounds = np.array([[0.0] * 3, [255.0] * 3])  # what views are clamped to (imaging.match_colour)
         self._start_flow = None  # (view, target, its gray, flows) the fit measured before the first pass
 
@@ -115,7 +115,7 @@ class Method:
         if start is not None and start[0] is view and start[1] is target:  # the start's flow, measured in fit
             a, fwd, bwd = start[2:]
         else:
-            a, fwd, bwd = dense_flow(s, view, target, o, back=bool(o.fb_tol))
+            a, fwd, bwd = dense_flow(s, view, target, o, back=bool(o.fb_tol), full=self._full)
         # aperture: the structure tensor of the view; textureless points weigh ~0, edges constrain only their
         # normal direction (point-to-line), corners both
         g = a.astype(np.float32) / 255.0
@@ -166,12 +166,12 @@ class Method:
                goal: np.ndarray, mats: np.ndarray, fixed_sim: bool = False, sim0: np.ndarray | None = None,
                hold_shift: bool = False, iters: int | None = None, hold_head: bool = False,
                hold: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
-        """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`,
-        prior toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity
-        (`hold_shift`: its shift held at `sim`'s, its scale and rotation free; `hold`: control rows held at u0's
-        values; `hold_head`: the head row held at u's). The residuals and the costs that
-        accept a step come from the rig model itself at each iterate; its Jacobian is measured once at u (one
-        batch per pass) and kept for the pass; `iters` (`lm_iters`) at most. Returns (new u, new similarity)."""
+        """Levenberg-Marquardt (Huber IRLS on the aperture-weighted flow residuals of the solve rows `idx`, prior
+        toward u0) on the free parameters and, unless fixed or replaced by a head row, the similarity (`hold_shift`:
+        its shift held at `sim`'s, its scale and rotation free; `hold`: rows held at neutral; `hold_head`: the head row
+        held at u's). The residuals and the costs that accept a step come from the rig model itself at each iterate;
+        its Jacobian is measured once at u (one batch per pass) and kept for the pass; `iters` (`lm_iters`) at most.
+        Returns (new u, new similarity)."""
         o = self.options
         free = s.space.free
         x0, x = u0[free].astype(np.float64), u[free].astype(np.float64)
@@ -187,7 +187,7 @@ class Method:
         reg = np.concatenate([np.full(d, lam), lam_sim])
         if hold_head:  # the head row held where it is (flow_frame.head_is_noise)
             reg[:d][np.argwhere(free)[:, 0] == s.space.head_row] = 1e12
-        held = np.isin(np.argwhere(free)[:, 0], hold)  # rows held at the start (flow_frame.quiet_rows)
+        held = np.isin(np.argwhere(free)[:, 0], hold)  # rows held at neutral (flow_frame.quiet_rows)
         reg[:d][held] = 1e12
         # the rig-model pixels q at u (before the similarity), their Jacobian (n, 2, D) (flow_jacobian)
         keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
@@ -195,6 +195,7 @@ class Method:
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
         verts, exact = s.solve_rows(o.face_tol)[idx], {x.tobytes(): q}
+        x0 = np.where(held, s.space.neutral()[free], x0)
         x = np.where(held, x0, x)
 
         def rig_pixels(xv):  # (n, 2) the rig model's own pixels at xv (not linearised), each point evaluated once
@@ -261,7 +262,7 @@ class Method:
         warm = bool(np.any(np.abs(u0 - space.neutral())[space.free] > 1e-9))
         min_gain = max(float(o.min_gain), float(o.warm_min_gain) if warm else 0.0)
         self._reuse = float(o.jac_reuse) if warm else 0.0  # a cold start keeps a fresh Jacobian each pass
-        self._warm = warm
+        self._warm, self._full = warm, o.full(warm)
         if (why := tracker.exhausted()) is not None:
             return tracker.result(why)
         best = {"loss": np.inf}
@@ -269,7 +270,7 @@ class Method:
         # a colour grade of the whole frame is not the face's: the target in the start's colours, and every
         # view clipped where the grade clipped the target
         given = target
-        a, fwd, bwd = dense_flow(s, start_img[0], target, o)
+        a, fwd, bwd = dense_flow(s, start_img[0], target, o, full=self._full)
         target, self._bounds = match_colour(target, start_img[0], *onto(fwd, bwd, float(o.fb_tol or 1.5 * s.scale)))
         # no grade: the first pass's flow (the start unmoved, this target) is the one just measured
         self._start_flow = (start_img[0], target, a, fwd, bwd if o.fb_tol else None) if target is given else None
@@ -281,8 +282,7 @@ class Method:
             (img,) = [unused.pop()] if first else tracker.render([u])
             tracker.iterations += 1
             with timed("loss"):
-                moved = s.warp(img, sim)
-                view = clamp(moved, self._bounds)
+                view = clamp(moved := s.warp(img, sim), self._bounds)
                 loss = pixel_loss(prepare(view), goal)
             tracker.offer(u, loss, moved)
             if loss < best["loss"]:  # the similarity of the best fit goes with it
@@ -371,10 +371,10 @@ class Method:
                                                                    float(o.stab_min_px)):
                     new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
                                                **{**args, "fixed_sim": True})  # the head and S held
-                if not self._warm and o.control_min_px > 0:  # rows moved by less than it: held at the start
-                    new, new_sim = hold_quiet(s, u0, (new, new_sim), s.solve_rows(o.face_tol), float(o.control_min_px),
-                                              lambda held: self._solve(s, cur, stab, u0, idx, goal_px, mats, hold=held,
-                                                                       **args))
+                if o.control_min_px > 0:  # rows moved by less than it from neutral: held there
+                    new, new_sim = hold_quiet(s, space.neutral(), (new, new_sim), s.solve_rows(o.face_tol),
+                                              float(o.control_min_px), lambda held: self._solve(
+                                                  s, cur, stab, u0, idx, goal_px, mats, hold=held, **args))
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px)
                 if moved < o.min_step:

@@ -229,19 +229,20 @@ def normalised_gray(img: np.ndarray, blur: float) -> np.ndarray:
     return np.clip(128.0 + 48.0 * (g - m) / max(s, 1e-3), 0, 255).astype(np.uint8)
 
 
-def dense_flow(s: FlowSetup, view: np.ndarray, target: np.ndarray, o,
-               back: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def dense_flow(s: FlowSetup, view: np.ndarray, target: np.ndarray, o, back: bool = True,
+               full: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """OpenCV's DIS flow between the view and the target as the flow options `o` (blur, preset) prepare them,
-    its finest scale as many octaves coarser as the frame is larger than 256 pixels (the preset's patches are
-    of a 256-pixel frame) -> (the view's normalised gray, (H, W, 2) flow view -> target, and target -> view
-    when `back`, else None)."""
+    down to the preset's finest scale (`full`: to full resolution; the medium preset stops at half), as many
+    octaves coarser as the frame is larger than 256 pixels (the preset's patches are of a 256-pixel frame) ->
+    (the view's normalised gray, (H, W, 2) flow view -> target, and target -> view when `back`, else None)."""
     import cv2
 
     with timed("flow"):
         a, b = normalised_gray(view, o.blur), normalised_gray(target, o.blur)
         dis = cv2.DISOpticalFlow_create(o.preset)
-        if octaves := int(round(np.log2(s.scale))):
-            dis.setFinestScale(max(0, dis.getFinestScale() + octaves))
+        finest = 0 if full else dis.getFinestScale()
+        if (octaves := int(round(np.log2(s.scale)))) or full:
+            dis.setFinestScale(max(0, finest + octaves))
         return a, dis.calc(a, b, None), dis.calc(b, a, None) if back else None
 
 
