@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from rigfit_trainer.methods.flow_frame import head_is_noise
-from trainer_helpers import neutral_scene
+from trainer_helpers import fit_ratio, neutral_scene
 
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
 
@@ -38,31 +38,17 @@ def test_a_head_step_below_the_threshold_is_noise():
 @needs_bpy
 def test_a_smile_without_head_motion_is_fitted_with_the_head_row(registered, monkeypatch):
     from rigfit_trainer.methods import flow
-    from rigfit_trainer.methods.base import Budget, RegContext
-    from rigfit_trainer.methods.flow_setup import setup_for
-    from rigfit_trainer.pipeline import build_method
 
     folder = registered("sample")
     with neutral_scene(folder) as (reg, space, render, neutral, _):
         gt = space.neutral()
         for side in ("lip_corner.L", "lip_corner.R"):  # the corners pulled: a smile, the head at rest
             gt[space.names.index(side), 2] -= 0.25
-        (target,) = render([gt])
-        s = setup_for(RegContext.load(folder, reg), space)
-        rows = s.face_rows(1e-4)
-        at_gt = s.pixels(gt[None], rows)[0]
-        away = np.linalg.norm(s.pixels(space.neutral()[None], rows)[0] - at_gt, axis=1).mean()
-
-        def ratio(options: dict) -> float:
-            method = build_method("flow", options, RegContext.load(folder, reg))
-            u = method.fit(target, space, render, Budget(renders=60)).u
-            return float(np.linalg.norm(s.pixels(u[None], rows)[0] - at_gt, axis=1).mean() / away)
-
-        print("GT moves the face rows by", round(float(away), 3), "px on average")
-        now = ratio({})  # with the head rule and the rule for quiet rows (test_quiet_rows.py), the head among them
-        alone = ratio({"control_min_px": 0})
+        fit = fit_ratio(folder, reg, space, render, gt)
+        now = fit({})[0]  # with the head rule and the rule for quiet rows (test_quiet_rows.py), the head among them
+        alone = fit({"control_min_px": 0})[0]
         monkeypatch.setattr(flow, "head_is_noise", lambda *a: False)
-        before = ratio({"control_min_px": 0})
+        before = fit({"control_min_px": 0})[0]
         print(f"smile without head motion: ratio {before:.3f} without the rule, {alone:.3f} with it, {now:.3f} with "
               "the quiet rows too")
         assert alone < 0.6 and alone < before - 0.2, (alone, before)

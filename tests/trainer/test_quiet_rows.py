@@ -6,61 +6,61 @@ of a pixel each, which over the whole face added more error than the brows' own.
 from __future__ import annotations
 
 import importlib.util
-import types
-
 import numpy as np
 import pytest
 
-from rigfit_trainer.methods.flow_frame import quiet_rows
-from trainer_helpers import neutral_scene
+from rigfit_trainer.methods.flow_frame import hold_quiet, quiet_rows
+from trainer_helpers import fit_ratio, neutral_scene
 
 needs_bpy = pytest.mark.skipif(importlib.util.find_spec("bpy") is None, reason="bpy is not installed")
 
 
-def _setup():
-    """A stand-in FlowSetup: 3 points; row 0 moves them along x by 5 px per unit, row 1 along y by 20 px, row 2
-    along x by 1 px."""
-    def pixels(us, rows):
-        base = np.stack([np.arange(3.0), np.zeros(3)], 1)[rows]
-        return np.stack([base + np.stack([np.full(len(rows), 5.0 * u[0, 0] + 1.0 * u[2, 0]),
-                                          np.full(len(rows), 20.0 * u[1, 0])], 1) for u in us])
-    return types.SimpleNamespace(space=types.SimpleNamespace(head_row=None), pixels=pixels)
+def _space():
+    """3 rows of one free axis each, 3 points: row 0 moves them along x by 5 px per unit, row 1 along y by 20 px,
+    row 2 along x by 1 px -> (free (3, 6), Jacobian (3, 2, 3))."""
+    free = np.zeros((3, 6), bool)
+    free[:, 0] = True
+    jac = np.zeros((3, 2, 3))
+    jac[:, 0, 0], jac[:, 1, 1], jac[:, 0, 2] = 5.0, 20.0, 1.0
+    return free, jac
 
 
 def test_rows_whose_own_move_is_below_the_threshold_are_quiet():
-    start, new = np.zeros((3, 6)), np.zeros((3, 6))
+    free, jac = _space()
+    rest, new = np.zeros((3, 6)), np.zeros((3, 6))
     new[0, 0], new[1, 0], new[2, 0] = 0.3, 0.01, 0.2  # 1.5 px, 0.2 px, 0.2 px
-    rows = np.arange(3)
-    assert quiet_rows(_setup(), start, new, rows, 0.5) == [1, 2]
-    assert quiet_rows(_setup(), start, new, rows, 0.1) == []
+    assert quiet_rows(free, rest, new, jac, 0.5) == [1, 2]
+    assert quiet_rows(free, rest, new, jac, 0.1) == []
     new[1, 0] = 0.0  # not moved: not listed
-    assert quiet_rows(_setup(), start, new, rows, 0.5) == [2]
-    assert quiet_rows(_setup(), start, start, rows, 0.5) == []
+    assert quiet_rows(free, rest, new, jac, 0.5) == [2]
+    assert quiet_rows(free, rest, rest, jac, 0.5) == []
+
+
+def test_the_quiet_rows_are_held_until_none_is_left():
+    free, jac = _space()
+    rest, new = np.zeros((3, 6)), np.zeros((3, 6))
+    new[0, 0], new[1, 0], new[2, 0] = 0.3, 0.01, 0.3  # row 1 quiet; row 2 (0.3 px) quiet too
+    calls = []
+
+    def solve(held):  # the rows held at rest, the others where the first solve put them
+        calls.append(held)
+        u = new.copy()
+        u[list(held)] = 0.0
+        return u, np.zeros(4)
+
+    u, _ = hold_quiet(free, rest, (new, np.zeros(4)), lambda: jac, 0.5, solve)
+    assert calls == [(1, 2)] and u[0, 0] == 0.3 and not u[1:].any()
 
 
 @needs_bpy
 def test_a_brow_raise_of_the_face_alone_moves_nothing_else(registered):
-    from rigfit_trainer.methods.base import Budget, RegContext
-    from rigfit_trainer.methods.flow_setup import setup_for
-    from rigfit_trainer.pipeline import build_method
-
     folder = registered("sample")
     with neutral_scene(folder) as (reg, space, render, neutral, _):
         gt = space.neutral()
         brows = [n for n in space.names if n.startswith("brow_")]
         for name in brows:  # every brow control raised, the head and the rest of the face at rest
             gt[space.names.index(name), 2] -= 0.4
-        (target,) = render([gt])
-        s = setup_for(RegContext.load(folder, reg), space)
-        rows = s.solve_rows(1e-4)
-        at_gt = s.pixels(gt[None], rows)[0]
-        away = np.linalg.norm(s.pixels(space.neutral()[None], rows)[0] - at_gt, axis=1).sum()
-
-        def fit(options: dict) -> tuple[float, np.ndarray]:
-            u = build_method("flow", options, RegContext.load(folder, reg)).fit(target, space, render,
-                                                                                 Budget(renders=60)).u
-            return float(np.linalg.norm(s.pixels(u[None], rows)[0] - at_gt, axis=1).sum() / away), u
-
+        fit = fit_ratio(folder, reg, space, render, gt)
         now, u = fit({})
         before, _ = fit({"control_min_px": 0})
         others = [i for i, n in enumerate(space.names) if n not in brows]
@@ -72,7 +72,6 @@ def test_a_brow_raise_of_the_face_alone_moves_nothing_else(registered):
         init = space.neutral() + 0.75 * (gt - space.neutral())
         eye = next(i for i, n in enumerate(space.names) if n.startswith("eye"))
         init[eye, np.flatnonzero(space.free[eye])[0]] += 0.003
-        warm = build_method("flow", {}, RegContext.load(folder, reg)).fit(target, space, render, Budget(renders=60),
-                                                                           init=init).u
+        _, warm = fit({}, init=init)
         print("warm start: the eye row", warm[eye], "neutral", space.neutral()[eye])
         assert np.abs(warm[others] - space.neutral()[others]).max() < 1e-6  # held at neutral, not at the start

@@ -86,3 +86,25 @@ def neutral_scene(folder: Path, head: bool = True):
             return np.linalg.norm(s.pixels(u[None], rows)[0] - at_rest, axis=1)
 
         yield reg, space, render, neutral, drift
+
+
+def fit_ratio(folder: Path, reg, space: ControlSpace, render, gt: np.ndarray):
+    """fit(options, init=None) -> (ratio, u): flow with `options` fitted to the render of the GT u `gt`
+    (60 renders), and its ratio on the rig model at the solve rows (sum |fit - GT| / sum |neutral - GT|, px)."""
+    from rigfit_trainer.methods.base import Budget, RegContext
+    from rigfit_trainer.methods.flow_setup import setup_for
+    from rigfit_trainer.pipeline import build_method
+
+    (target,) = render([gt])
+    s = setup_for(RegContext.load(folder, reg), space)
+    rows = s.solve_rows(1e-4)
+    at_gt = s.pixels(gt[None], rows)[0]
+    away = np.linalg.norm(s.pixels(space.neutral()[None], rows)[0] - at_gt, axis=1).sum()
+
+    def fit(options: dict, init: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+        method = build_method("flow", options, RegContext.load(folder, reg))
+        u = method.fit(target, space, render, Budget(renders=60), init=init).u
+        return float(np.linalg.norm(s.pixels(u[None], rows)[0] - at_gt, axis=1).sum() / away), u
+
+    return fit
+

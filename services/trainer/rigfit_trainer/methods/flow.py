@@ -191,7 +191,7 @@ class Method:
         reg[:d][held] = 1e12
         # the rig-model pixels q at u (before the similarity), their Jacobian (n, 2, D) (flow_jacobian)
         keep, q, jq = self._jac.get(s, u, idx, self._q, o.face_tol, float(o.fd_step), self._reuse)
-        idx, goal, mats = idx[keep], goal[keep], mats[keep]
+        idx, goal, mats, self._last_jac = idx[keep], goal[keep], mats[keep], jq
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
         verts, exact = s.solve_rows(o.face_tol)[idx], {x.tobytes(): q}
@@ -372,7 +372,7 @@ class Method:
                     new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
                                                **{**args, "fixed_sim": True})  # the head and S held
                 if o.control_min_px > 0:  # rows moved by less than it from neutral: held there
-                    new, new_sim = hold_quiet(s, space.neutral(), (new, new_sim), s.solve_rows(o.face_tol),
+                    new, new_sim = hold_quiet(space.free, space.neutral(), (new, new_sim), lambda: self._last_jac,
                                               float(o.control_min_px), lambda held: self._solve(
                                                   s, cur, stab, u0, idx, goal_px, mats, hold=held, **args))
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),

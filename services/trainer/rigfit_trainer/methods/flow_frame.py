@@ -37,30 +37,32 @@ def head_is_noise(s: FlowSetup, cur: np.ndarray, new: np.ndarray, rows: np.ndarr
     return float(np.linalg.norm(p[0] - p[1], axis=1).max()) < min_px
 
 
-def quiet_rows(s: FlowSetup, start: np.ndarray, new: np.ndarray, rows: np.ndarray, min_px: float) -> list[int]:
-    """The rows of the space (controls, shape keys, the head) that `new` moves away from `start` and that, put
-    back alone, move none of the vertex `rows` by `min_px` (the noise rule of `stabilise` and head_is_noise):
+def quiet_rows(free: np.ndarray, rest: np.ndarray, new: np.ndarray, jac: np.ndarray, min_px: float) -> list[int]:
+    """The rows of a space (controls, shape keys, the head; `free` (C, 6) its free axes) that `new` moves away
+    from `rest` and whose move, to first order (the solve's Jacobian `jac` (n, 2, D) of its points' pixels in
+    the free axes), shifts none of the points by `min_px` (the noise rule of `stabilise` and head_is_noise):
     the eyes turned by a degree or a lid moved by a hair all over a face add up to more error than the
     expression beside them (docs/fitting.md)."""
-    moved = np.flatnonzero(np.abs(new - start).max(axis=1) > 1e-9)
-    if not len(moved):
+    axes = np.argwhere(free)  # (D, 2): row, channel; a row's axes are contiguous
+    delta = (new - rest)[free]
+    if not len(axes) or not np.any(np.abs(delta) > 1e-9):
         return []
-    back = np.repeat(new[None], len(moved) + 1, axis=0)
-    back[np.arange(1, len(moved) + 1), moved] = start[moved]
-    p = s.pixels(back, rows)  # (1 + moved, n, 2)
-    shift = np.linalg.norm(p[1:] - p[:1], axis=2).max(axis=1)
-    return [int(r) for r, d in zip(moved, shift) if d < min_px]
+    starts = np.flatnonzero(np.r_[True, axes[1:, 0] != axes[:-1, 0]])
+    moves = np.add.reduceat(jac * delta[None, None, :], starts, axis=2)  # (n, 2, rows with free axes)
+    shift = np.linalg.norm(moves, axis=1).max(axis=0, initial=0.0)
+    moved = np.add.reduceat(np.abs(delta), starts) > 1e-9
+    return [int(axes[k, 0]) for k, d, m in zip(starts, shift, moved) if m and d < min_px]
 
 
-def hold_quiet(s: FlowSetup, start: np.ndarray, fit: tuple[np.ndarray, np.ndarray], rows: np.ndarray,
+def hold_quiet(free: np.ndarray, rest: np.ndarray, fit: tuple[np.ndarray, np.ndarray], jac: Callable[[], np.ndarray],
                min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]]
                ) -> tuple[np.ndarray, np.ndarray]:
-    """The solve's (u, similarity) `fit` made again by `solve(held rows)` with its quiet rows (quiet_rows over
-    the vertex `rows`) held at `start`, until none is left (3 solves at most): the others take up what the
-    held ones explained."""
+    """The solve's (u, similarity) `fit` made again by `solve(held rows)` with its quiet rows (quiet_rows, the
+    last solve's Jacobian `jac()`) held at `rest`, until none is left (3 solves at most): the others take up
+    what the held ones explained."""
     held = []
     for _ in range(3):
-        more = [r for r in quiet_rows(s, start, fit[0], rows, min_px) if r not in held]
+        more = [r for r in quiet_rows(free, rest, fit[0], jac(), min_px) if r not in held]
         if not more:
             break
         held += more
