@@ -373,7 +373,7 @@ class Method:
                                                **{**args, "fixed_sim": True})  # the head and S held
                 if o.control_min_px > 0:  # rows moved by less than it from neutral: held there
                     new, new_sim = hold_quiet(space.free, space.neutral(), (new, new_sim), lambda: self._last_jac,
-                                              float(o.control_min_px), lambda held: self._solve(
+                                              float(o.control_min_px), None if self._warm else lambda held: self._solve(
                                                   s, cur, stab, u0, idx, goal_px, mats, hold=held, **args))
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px)

@@ -55,11 +55,16 @@ def quiet_rows(free: np.ndarray, rest: np.ndarray, new: np.ndarray, jac: np.ndar
 
 
 def hold_quiet(free: np.ndarray, rest: np.ndarray, fit: tuple[np.ndarray, np.ndarray], jac: Callable[[], np.ndarray],
-               min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]]
+               min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]] | None
                ) -> tuple[np.ndarray, np.ndarray]:
     """The solve's (u, similarity) `fit` made again by `solve(held rows)` with its quiet rows (quiet_rows, the
     last solve's Jacobian `jac()`) held at `rest`, until none is left (3 solves at most): the others take up
-    what the held ones explained."""
+    what the held ones explained. Without `solve` the quiet rows are put back at `rest` and the rest kept."""
+    if solve is None:
+        u = fit[0].copy()
+        quiet = quiet_rows(free, rest, u, jac(), min_px)
+        u[quiet] = rest[quiet]
+        return u, fit[1]
     held = []
     for _ in range(3):
         more = [r for r in quiet_rows(free, rest, fit[0], jac(), min_px) if r not in held]
