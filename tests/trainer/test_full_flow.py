@@ -1,4 +1,4 @@
-"""Flow at full resolution from a cold start (flow option `full_flow`): OpenCV's medium DIS preset stops at half
+"""Flow at full resolution (flow option `full_flow`, off by default): OpenCV's medium DIS preset stops at half
 resolution, where a few pixels of motion of a small feature (a mouth corner on a 60-pixel face) are smoothed
 away."""
 
@@ -43,4 +43,4 @@ def test_full_resolution_follows_a_small_feature_better():
 def test_full_flow_applies_where_the_option_says(mode, cold, warm):
     o = Method(full_flow=mode).given
     assert o.full(warm=False) == cold and o.full(warm=True) == warm
-    assert Method().given.full_flow == "cold"
+    assert Method().given.full_flow == "never"  # off by default: docs/fitting.md

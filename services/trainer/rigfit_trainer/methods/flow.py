@@ -15,7 +15,7 @@ fitted on pixel pairs that their dense flow aligns, and applied only where it ex
 grade), and every view is clipped where the grade clipped it. Each pass:
 
 1. flow: view and target in gray, blurred (`blur` sigma), normalised over the frame (mean / std); OpenCV DIS dense flow
-   both ways (to full resolution from a cold start: `full_flow`); a vertex whose forward-backward error exceeds
+   both ways (to full resolution with `full_flow`); a vertex whose forward-backward error exceeds
    `fb_tol` px (+ 5% of its motion) is dropped.
 2. correspondences at VISIBLE vertices (a point z-buffer of all vertices, `vis_cell` px cells, 3x3
    neighbourhood, `vis_depth` face heights of depth tolerance): the FACE vertices (those any free axis moves
@@ -195,7 +195,7 @@ class Method:
         n = max(len(idx), 1)
         c = np.asarray(s.centre, np.float64)
         verts, exact = s.solve_rows(o.face_tol)[idx], {x.tobytes(): q}
-        x0 = np.where(held, s.space.neutral()[free], x0)
+        x0 = np.where(held, s.space.neutral()[free], x0) if hold else x0
         x = np.where(held, x0, x)
 
         def rig_pixels(xv):  # (n, 2) the rig model's own pixels at xv (not linearised), each point evaluated once

@@ -30,7 +30,7 @@ class FlowOptions(MethodOptions):
     prior: float = Field(3e-2, ge=0)  # px^2 per unit u^2: pull of each free parameter toward the start point
     blur: float = Field(1.5, ge=0)  # Gaussian sigma (px) before flow; 0: none
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"  # OpenCV DIS preset (PRESETS)
-    full_flow: Literal["cold", "always", "never"] = "cold"  # DIS to full resolution: from a cold start, always, never
+    full_flow: Literal["never", "cold", "always"] = "never"  # DIS to full resolution: never, from a cold start, always
     fb_tol: float | None = Field(1.5, ge=0)  # px: forward-backward flow consistency tolerance (0 or None: no check)
     vis_cell: float = Field(3, gt=0)  # px: z-buffer cell size for vertex visibility
     vis_depth: float = Field(0.02, gt=0)  # face heights: depth tolerance behind the frontmost vertex of a cell block
