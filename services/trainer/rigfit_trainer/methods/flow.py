@@ -72,7 +72,7 @@ from rigfit_trainer.methods.base import Budget, FitResult, Progress, RegContext,
 from rigfit_trainer.methods.flow_setup import (FlowSetup, align_rigid, aperture_norm, apply_similarity, dense_flow,
                                                 huber, onto, sample_field, setup_for, similarity_jacobian, visible)
 from rigfit_trainer.methods.flow_jacobian import JacobianCache, bit_reversed_rank, stable_subsample
-from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, head_is_noise, hold_quiet, stabilise
+from rigfit_trainer.methods.flow_frame import anchor_fit, frame_shift, exact_quiet, head_is_noise, hold_quiet, stabilise
 from rigfit_trainer.methods.flow_options import FlowOptions
 from rigfit_trainer.methods.flow_start import start_candidate
 from rigfit_trainer.params import ControlSpace
@@ -180,7 +180,6 @@ class Method:
         sim_on = o.similarity > 0 and not fixed_sim
         ls = float(o.head_sim_prior) if s.has_head else 1e-4  # with a head row: the head moves first
         lam_sim = np.array([ls, ls, ls * s.scale_px ** 2, ls * s.scale_px ** 2]) if sim_on else np.full(4, 1e12)
-        # the similarity's prior pulls toward sim0 (the frame's own shift, when measured), fixed: held where it is
         sim_ref = (np.zeros(4) if sim0 is None else sim0.astype(np.float64)) if sim_on else sim.astype(np.float64)
         if sim_on and hold_shift:  # the frame's measured shift: held where it is (scale and rotation stay free)
             lam_sim[:2], sim_ref[:2] = 1e12, sim[:2]
@@ -308,9 +307,7 @@ class Method:
 
     def _keep_start(self, s: FlowSetup, tracker: Tracker, target: np.ndarray, goal: np.ndarray, u0: np.ndarray,
                     start_img: list, warm: bool) -> None:
-        """The start against the fit (flow_start.start_candidate): from neutral, a fit that lowers the start's
-        colour-blind loss by less than the fraction `keep_start` is noise, and the start is the fit
-        (`self.start_gain`: the fraction; None when nothing was fitted)."""
+        """From neutral, a fit lowering the start's loss by less than `keep_start` (flow_start) is the start."""
         self.start_gain = None
         if not start_img or tracker.best_u is None or tracker.best_image is None:
             return
@@ -371,10 +368,12 @@ class Method:
                                                                    float(o.stab_min_px)):
                     new, new_sim = self._solve(s, cur, stab, u0, idx, goal_px, mats, hold_head=True,
                                                **{**args, "fixed_sim": True})  # the head and S held
-                if o.control_min_px > 0:  # rows moved by less than it from neutral: held there
-                    new, new_sim = hold_quiet(space.free, space.neutral(), (new, new_sim), lambda: self._last_jac,
-                                              float(o.control_min_px), None if self._warm else lambda held: self._solve(
-                                                  s, cur, stab, u0, idx, goal_px, mats, hold=held, **args))
+                if (px := float(o.control_min_px)) > 0:  # rows moved by less than it from neutral: held there
+                    rest, exact = space.neutral(), getattr(s, "kind", "lbs") != "lbs"  # a channel model: confirm
+                    new, new_sim = hold_quiet(space.free, rest, (new, new_sim), lambda: self._last_jac, px, None if
+                                              self._warm else lambda held: self._solve(s, cur, stab, u0, idx, goal_px,
+                                                                                       mats, hold=held, **args), (
+                        lambda r, un: exact_quiet(s, rest, un, r, s.solve_rows(o.face_tol), px)) if exact else None)
                 moved = max(np.abs(new - cur)[space.free].max(initial=0.0), np.abs(new_sim[2:] - cur_sim[2:]).max(),
                             np.abs(new_sim[:2] - cur_sim[:2]).max() / s.scale_px)
                 if moved < o.min_step:
@@ -398,3 +397,4 @@ class Method:
                 pending = (half, half_sim)
             tracker.report(pixel=tracker.best_loss, last=new_loss, **getattr(self, "last", {}))
         return "converged", aligned
+

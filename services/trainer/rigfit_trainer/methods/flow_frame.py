@@ -54,20 +54,32 @@ def quiet_rows(free: np.ndarray, rest: np.ndarray, new: np.ndarray, jac: np.ndar
     return [int(axes[k, 0]) for k, d, m in zip(starts, shift, moved) if m and d < min_px]
 
 
+def exact_quiet(s: FlowSetup, rest: np.ndarray, u: np.ndarray, row: int, rows: np.ndarray, min_px: float) -> bool:
+    """Whether putting `row` of u back at `rest` moves none of the vertex `rows` by `min_px` (the rig model's own
+    pixels, two evaluations)."""
+    back = u.copy()
+    back[row] = rest[row]
+    p = s.pixels(np.stack([u, back]), rows)
+    return float(np.linalg.norm(p[0] - p[1], axis=1).max()) < min_px
+
+
 def hold_quiet(free: np.ndarray, rest: np.ndarray, fit: tuple[np.ndarray, np.ndarray], jac: Callable[[], np.ndarray],
-               min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]] | None
-               ) -> tuple[np.ndarray, np.ndarray]:
+               min_px: float, solve: Callable[[tuple[int, ...]], tuple[np.ndarray, np.ndarray]] | None,
+               check: Callable[[int, np.ndarray], bool] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The solve's (u, similarity) `fit` made again by `solve(held rows)` with its quiet rows (quiet_rows, the
     last solve's Jacobian `jac()`) held at `rest`, until none is left (3 solves at most): the others take up
-    what the held ones explained. Without `solve` the quiet rows are put back at `rest` and the rest kept."""
+    what the held ones explained. Without `solve` the quiet rows are put back at `rest` and the rest kept.
+    `check(row, u)`, when given, confirms each row found to first order (exact_quiet on a control rig's
+    quadratic channel model, whose channels' derivatives at neutral understate their motion)."""
     if solve is None:
         u = fit[0].copy()
-        quiet = quiet_rows(free, rest, u, jac(), min_px)
+        quiet = [r for r in quiet_rows(free, rest, u, jac(), min_px) if check is None or check(r, u)]
         u[quiet] = rest[quiet]
         return u, fit[1]
     held = []
     for _ in range(3):
-        more = [r for r in quiet_rows(free, rest, fit[0], jac(), min_px) if r not in held]
+        more = [r for r in quiet_rows(free, rest, fit[0], jac(), min_px)
+                if r not in held and (check is None or check(r, fit[0]))]
         if not more:
             break
         held += more
