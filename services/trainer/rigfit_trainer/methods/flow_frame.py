@@ -29,12 +29,8 @@ def head_is_noise(s: FlowSetup, cur: np.ndarray, new: np.ndarray, rows: np.ndarr
     """True when the step cur -> new changes the head row and that change alone moves none of the vertex `rows`
     by `min_px` (the rule `stabilise` applies to the similarity): on a sharp frame a head moved by a fraction of
     a pixel costs more pixel loss than the face change beside it explains (docs/fitting.md)."""
-    held = new.copy()
-    held[s.space.head_row] = cur[s.space.head_row]
-    if np.array_equal(held, new):
-        return False
-    p = s.pixels(np.stack([new, held]), rows)
-    return float(np.linalg.norm(p[0] - p[1], axis=1).max()) < min_px
+    r = s.space.head_row
+    return not np.array_equal(new[r], cur[r]) and exact_quiet(s, cur, new, r, rows, min_px)
 
 
 def quiet_rows(free: np.ndarray, rest: np.ndarray, new: np.ndarray, jac: np.ndarray, min_px: float) -> list[int]:
